@@ -1,0 +1,59 @@
+# The commands a person types. `make run` and `make test` set everything up on a fresh machine.
+PYTHON ?= python3
+VENV ?= .venv
+# CPU wheel by default; set e.g. TORCH_VERSION=2.9.1 or TORCH_SPEC="torch --index-url ..." for another build.
+TORCH_VERSION ?= 2.13.0
+TORCH_SPEC ?= torch==$(TORCH_VERSION)
+EXTRAS ?= tests,notebooks
+RUN_DIR ?= runs/preview
+PYTEST_ARGS ?=
+
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-$(TORCH_VERSION)
+
+.PHONY: install system-deps run test lint format bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+# Torch first, pinned, so that the package's `torch>=2.8` is already met and pip downloads no CUDA build.
+$(STAMP): $(BIN)/python setup.cfg pyproject.toml
+	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	touch $(STAMP)
+
+# MuJoCo renders headless through EGL; Mesa's libEGL does it on the CPU (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri).
+system-deps:
+	@if ! ldconfig -p | grep -q libEGL_mesa; then \
+		if [ "$$(id -u)" = 0 ]; then \
+			echo "Installing Mesa EGL for headless MuJoCo rendering"; \
+			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri; \
+		else \
+			echo "Headless rendering needs Mesa EGL: sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"; \
+		fi; \
+	fi
+
+install: $(STAMP) system-deps
+
+run: install
+	$(BIN)/python -m sb3_achgn.data --systems all --output $(RUN_DIR)
+
+test: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: install
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+bench: install
+	$(BIN)/python -m sb3_achgn.benchmarks.speed
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache

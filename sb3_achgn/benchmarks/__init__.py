@@ -1,0 +1,1 @@
+"""Benchmarks: programs that print tables and draw plots (``shared/spec/benchmarks.md``); not tests."""

@@ -1,0 +1,3 @@
+from sb3_achgn.data.preview import main
+
+main()

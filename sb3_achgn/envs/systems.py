@@ -1,0 +1,220 @@
+"""Typed physics specifications of the seven control systems (``shared/spec/environments.md``).
+
+A :class:`PhysicsSpec` is what later code needs to know about a system without simulating it:
+its time step, which generalized coordinates the actions push and how hard, and the layout of the
+observation vector, with maps between observations and generalized coordinates ``(q, q_dot)``.
+The physics itself (masses, lengths, integrator) lives in the MJCF files under ``assets/``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, Literal, NamedTuple
+
+from sb3_achgn.utils import array_namespace
+
+CoordinateKind = Literal["slide", "hinge"]
+EntryKind = Literal["position", "cos", "sin", "velocity"]
+
+
+class ObsEntry(NamedTuple):
+    """One entry of the observation vector: what it is and which generalized coordinate it describes."""
+
+    kind: EntryKind
+    coordinate: int
+    label: str
+
+
+@dataclass(frozen=True)
+class PhysicsSpec:
+    """What is known about one of the seven systems, independent of the simulator.
+
+    Generalized coordinates are in MuJoCo's ``qpos`` order: the cart's slide joint ``x`` first (where
+    there is a cart), then the hinge angles, each relative to the previous link, with 0 = upright.
+
+    :param name: short name, e.g. ``"cart2pole"``.
+    :param env_id: Gymnasium id, e.g. ``"sb3_achgn/Cart2Pole-v0"``.
+    :param xml: MJCF file name under ``sb3_achgn/envs/assets``.
+    :param dt: environment time step in seconds (one RK4 step of MuJoCo).
+    :param coordinates: kind of each generalized coordinate, ``"slide"`` (the cart) or ``"hinge"``.
+    :param actuated: index of the generalized coordinate each action dimension pushes.
+    :param action_scale: force (N) or torque (N m) of each action dimension at ``|a| = 1``.
+    :param gravity: gravitational acceleration in m/s^2 (0 for the reacher, which moves in a horizontal plane).
+    :param init_qpos: mean initial configuration (hanging down at rest).
+    :param init_noise: standard deviation of the Gaussian noise added to every coordinate at reset.
+    :param episode_steps: steps until truncation; the systems never terminate.
+    """
+
+    name: str
+    env_id: str
+    xml: str
+    dt: float
+    coordinates: tuple[CoordinateKind, ...]
+    actuated: tuple[int, ...]
+    action_scale: tuple[float, ...]
+    gravity: float = 9.8
+    init_qpos: tuple[float, ...] = ()
+    init_noise: float = 0.01
+    episode_steps: int = 1000
+
+    def __post_init__(self) -> None:
+        if len(self.actuated) != len(self.action_scale):
+            raise ValueError(f"{self.name}: one action scale per actuated coordinate is needed")
+        if len(self.init_qpos) != self.n:
+            raise ValueError(f"{self.name}: init_qpos needs {self.n} entries, got {len(self.init_qpos)}")
+
+    @property
+    def n(self) -> int:
+        """Number of generalized coordinates."""
+        return len(self.coordinates)
+
+    @property
+    def act_dim(self) -> int:
+        return len(self.actuated)
+
+    @property
+    def has_cart(self) -> bool:
+        return "slide" in self.coordinates
+
+    @cached_property
+    def cart_coordinate(self) -> int | None:
+        """Index of the cart's coordinate ``x`` in ``q``, or None."""
+        return self.coordinates.index("slide") if self.has_cart else None
+
+    @cached_property
+    def link_coordinates(self) -> tuple[int, ...]:
+        """Indices in ``q`` of the hinge angles, from the base to the tip of the chain."""
+        return tuple(i for i, kind in enumerate(self.coordinates) if kind == "hinge")
+
+    @cached_property
+    def coordinate_names(self) -> tuple[str, ...]:
+        """Names of the coordinates as in environments.md and the MJCF joints: x, theta1.. with a cart, else q1.."""
+        angle = "theta" if self.has_cart else "q"
+        names, links = [], 0
+        for kind in self.coordinates:
+            if kind == "slide":
+                names.append("x")
+            else:
+                links += 1
+                names.append(f"{angle}{links}")
+        return tuple(names)
+
+    @cached_property
+    def observation_layout(self) -> tuple[ObsEntry, ...]:
+        """Observation entries in order: positions (x raw, cos and sin of each angle), then all velocities."""
+        entries: list[ObsEntry] = []
+        for i, name in enumerate(self.coordinate_names):
+            if self.coordinates[i] == "slide":
+                entries.append(ObsEntry("position", i, name))
+            else:
+                entries += [ObsEntry("cos", i, f"cos {name}"), ObsEntry("sin", i, f"sin {name}")]
+        entries += [ObsEntry("velocity", i, f"d{name}/dt") for i, name in enumerate(self.coordinate_names)]
+        return tuple(entries)
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.observation_layout)
+
+    def obs_index(self, kind: EntryKind, coordinate: int) -> int:
+        """Position in the observation vector of the entry ``kind`` of coordinate ``coordinate``."""
+        for index, entry in enumerate(self.observation_layout):
+            if entry.kind == kind and entry.coordinate == coordinate:
+                return index
+        raise KeyError(f"{self.name} has no observation entry {kind!r} for coordinate {coordinate}")
+
+    def obs_to_generalized(self, obs: Any) -> tuple[Any, Any]:
+        """Map observations ``(..., obs_dim)`` to ``(q, q_dot)``, each ``(..., n)``; numpy or torch.
+
+        Angles come back through ``arctan2(sin, cos)``, so they lie in (-pi, pi].
+        """
+        xp = array_namespace(obs)
+        q = []
+        for i, kind in enumerate(self.coordinates):
+            if kind == "slide":
+                q.append(obs[..., self.obs_index("position", i)])
+            else:
+                q.append(xp.arctan2(obs[..., self.obs_index("sin", i)], obs[..., self.obs_index("cos", i)]))
+        q_dot = obs[..., self.n_positions :]
+        return xp.stack(q, -1), q_dot
+
+    def generalized_to_obs(self, q: Any, q_dot: Any) -> Any:
+        """Map ``(q, q_dot)``, each ``(..., n)``, to observations ``(..., obs_dim)``; numpy or torch."""
+        xp = array_namespace(q, q_dot)
+        columns = []
+        for entry in self.observation_layout:
+            if entry.kind == "position":
+                columns.append(q[..., entry.coordinate])
+            elif entry.kind == "cos":
+                columns.append(xp.cos(q[..., entry.coordinate]))
+            elif entry.kind == "sin":
+                columns.append(xp.sin(q[..., entry.coordinate]))
+            else:
+                columns.append(q_dot[..., entry.coordinate])
+        return xp.stack(columns, -1)
+
+    @property
+    def n_positions(self) -> int:
+        """Number of observation entries before the velocities."""
+        return self.obs_dim - self.n
+
+    def generalized_force(self, action: Any) -> Any:
+        """Generalized forces ``(..., n)`` of actions ``(..., act_dim)``.
+
+        Actions are clipped to [-1, 1], scaled by ``action_scale`` and placed on the actuated coordinates.
+        """
+        xp = array_namespace(action)
+        clipped = xp.clip(action, -1.0, 1.0)
+        zeros = clipped[..., 0] * 0.0
+        columns = [zeros] * self.n
+        for j, coordinate in enumerate(self.actuated):
+            columns[coordinate] = clipped[..., j] * self.action_scale[j]
+        return xp.stack(columns, -1)
+
+    def reward(self, obs: Any, action: Any, next_obs: Any) -> Any:
+        """Batched reward of transitions, numpy or torch: see :func:`sb3_achgn.envs.rewards.swing_up_reward`."""
+        from sb3_achgn.envs.rewards import swing_up_reward
+
+        return swing_up_reward(self, obs, action, next_obs)
+
+
+_PI = math.pi
+
+SYSTEMS: dict[str, PhysicsSpec] = {
+    spec.name: spec
+    for spec in (
+        PhysicsSpec("pendulum", "sb3_achgn/Pendulum-v0", "pendulum.xml", 0.02, ("hinge",), (0,), (2.0,),
+                    init_qpos=(_PI,)),
+        PhysicsSpec("reacher", "sb3_achgn/Reacher-v0", "reacher.xml", 0.02, ("hinge", "hinge"), (0, 1), (0.1, 0.1),
+                    gravity=0.0, init_qpos=(_PI, 0.0)),
+        PhysicsSpec("cartpole", "sb3_achgn/CartPole-v0", "cartpole.xml", 0.01, ("slide", "hinge"), (0,), (10.0,),
+                    init_qpos=(0.0, _PI)),
+        PhysicsSpec("cart2pole", "sb3_achgn/Cart2Pole-v0", "cart2pole.xml", 0.01, ("slide", "hinge", "hinge"),
+                    (0,), (10.0,), init_qpos=(0.0, _PI, 0.0)),
+        PhysicsSpec("acrobot", "sb3_achgn/Acrobot-v0", "acrobot.xml", 0.01, ("hinge", "hinge"), (1,), (1.75,),
+                    init_qpos=(_PI, 0.0)),
+        PhysicsSpec("cart3pole", "sb3_achgn/Cart3Pole-v0", "cart3pole.xml", 0.01,
+                    ("slide", "hinge", "hinge", "hinge"), (0, 3), (10.0, 1.0), init_qpos=(0.0, _PI, 0.0, 0.0)),
+        PhysicsSpec("acro3bot", "sb3_achgn/Acro3Bot-v0", "acro3bot.xml", 0.01, ("hinge", "hinge", "hinge"),
+                    (0, 2), (0.5, 2.0), init_qpos=(_PI, 0.0, 0.0)),
+    )
+}  # fmt: skip
+"""The seven systems by short name, in the paper's order."""
+
+
+class UnknownEnvironmentError(ValueError):
+    """An environment name that is neither one of the seven systems nor a registered Gymnasium id."""
+
+
+def valid_names() -> str:
+    return ", ".join(f"{name} ({spec.env_id})" for name, spec in SYSTEMS.items())
+
+
+def get_physics_spec(name: str) -> PhysicsSpec:
+    """The spec of one of the seven systems, by short name (any case) or Gymnasium id."""
+    key = name.strip()
+    for spec in SYSTEMS.values():
+        if key.lower() == spec.name or key == spec.env_id:
+            return spec
+    raise UnknownEnvironmentError(f"Unknown system {name!r}. Valid systems: {valid_names()}.")
