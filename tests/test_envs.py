@@ -1,10 +1,13 @@
 """The Gymnasium side of the seven systems: registration, names, spaces, seeding, truncation, errors, rendering."""
 
+import warnings
+
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sb3_achgn
 from sb3_achgn.envs import SYSTEMS, UnknownEnvironmentError, get_physics_spec, make, resolve_env_id
@@ -70,6 +73,12 @@ def test_spaces_dt_and_model_match_the_spec(system):
 def test_gymnasium_env_checker_passes(system):
     # Render modes are checked in test_rgb_array_frame: check_env would also try "human", which needs a display.
     check_env(make(system, render_mode="rgb_array").unwrapped, skip_render_check=True)
+
+
+def test_stable_baselines3_env_checker_passes_without_warnings(system):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # SB3 warns about spaces and dtypes its algorithms handle badly
+        sb3_check_env(make(system))
 
 
 def test_unknown_names_list_the_valid_ones():

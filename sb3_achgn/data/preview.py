@@ -40,11 +40,10 @@ def default_output(prefix: str) -> Path:
 def draw(dataset: TrajectoryDataset, path: Path, trajectory: int = 0) -> Path:
     """Rendered last frame of one trajectory beside its coordinates and rewards over time."""
     spec = get_physics_spec(dataset.system)
-    q, _ = spec.obs_to_generalized(dataset.observations[trajectory])
+    q, q_dot = spec.obs_to_generalized(dataset.observations[trajectory])
     env = make(spec.name, render_mode="rgb_array", width=360, height=300)
-    env.reset(seed=dataset.seed)
-    q_dot = spec.obs_to_generalized(dataset.observations[trajectory, -1])[1]
-    env.unwrapped.set_state(q[-1], q_dot)
+    env.reset(seed=dataset.seed)  # Gymnasium renders only after a reset
+    env.unwrapped.set_state(q[-1], q_dot[-1])
     frame = env.render()
     env.close()
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from sb3_achgn.envs.systems import SYSTEMS, UnknownEnvironmentError, valid_names
+from sb3_achgn.envs.systems import SYSTEMS, UnknownEnvironmentError, find_system, valid_names
 
 ENTRY_POINT = "sb3_achgn.envs.control_env:ControlSystemEnv"
 
@@ -27,12 +27,11 @@ def resolve_env_id(name: str) -> str:
     >>> resolve_env_id("cartpole")
     'sb3_achgn/CartPole-v0'
     """
-    key = name.strip()
-    for spec in SYSTEMS.values():
-        if key.lower() == spec.name or key == spec.env_id:
-            return spec.env_id
-    if key in gym.registry:
-        return key
+    spec = find_system(name)
+    if spec is not None:
+        return spec.env_id
+    if name.strip() in gym.registry:
+        return name.strip()
     raise UnknownEnvironmentError(
         f"Unknown environment {name!r}. The seven systems are: {valid_names()}; "
         "any other registered Gymnasium id (such as Pendulum-v1) is accepted as well."

@@ -211,10 +211,15 @@ def valid_names() -> str:
     return ", ".join(f"{name} ({spec.env_id})" for name, spec in SYSTEMS.items())
 
 
+def find_system(name: str) -> PhysicsSpec | None:
+    """The spec whose short name (any case) or Gymnasium id is ``name``, else None."""
+    key = name.strip()
+    return next((spec for spec in SYSTEMS.values() if key.lower() == spec.name or key == spec.env_id), None)
+
+
 def get_physics_spec(name: str) -> PhysicsSpec:
     """The spec of one of the seven systems, by short name (any case) or Gymnasium id."""
-    key = name.strip()
-    for spec in SYSTEMS.values():
-        if key.lower() == spec.name or key == spec.env_id:
-            return spec
-    raise UnknownEnvironmentError(f"Unknown system {name!r}. Valid systems: {valid_names()}.")
+    spec = find_system(name)
+    if spec is None:
+        raise UnknownEnvironmentError(f"Unknown system {name!r}. Valid systems: {valid_names()}.")
+    return spec
