@@ -1,0 +1,103 @@
+"""A scalar MLP H(x) that returns its input gradient dH/dx in the same pass, written out by hand.
+
+AC-HGN's latent dynamics need dH/dq and dH/dp at every unrolled step, and training differentiates
+through them (second derivatives of H). The usual way, ``torch.autograd.grad(H, x, create_graph=True)``,
+builds a second graph per step; here the backward pass through the MLP is written as ordinary,
+differentiable torch operations, so the training loss is one graph and autograd handles it once.
+:func:`autograd_input_gradient` is the plain reference the tests and the speed benchmark compare with.
+
+For layers z_l = W_l h_{l-1} + b_l, h_l = act(z_l), H = w_out . h_L + b_out:
+g_L = w_out;  g_{l-1} = W_l^T (g_l * act'(z_l));  dH/dx = g_0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from itertools import pairwise
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+
+def _softplus_derivative(z: th.Tensor) -> th.Tensor:
+    return th.sigmoid(z)
+
+
+def _tanh_derivative(z: th.Tensor) -> th.Tensor:
+    return 1.0 - th.tanh(z) ** 2
+
+
+def _silu_derivative(z: th.Tensor) -> th.Tensor:
+    sigmoid = th.sigmoid(z)
+    return sigmoid * (1.0 + z * (1.0 - sigmoid))
+
+
+def _sigmoid_derivative(z: th.Tensor) -> th.Tensor:
+    sigmoid = th.sigmoid(z)
+    return sigmoid * (1.0 - sigmoid)
+
+
+# name -> (activation, its derivative). Smooth activations only: training uses second derivatives of H,
+# which vanish almost everywhere for ReLU (achgn.md, "The model").
+ACTIVATIONS: dict[str, tuple[Callable[[th.Tensor], th.Tensor], Callable[[th.Tensor], th.Tensor]]] = {
+    "softplus": (F.softplus, _softplus_derivative),
+    "tanh": (th.tanh, _tanh_derivative),
+    "silu": (F.silu, _silu_derivative),
+    "sigmoid": (th.sigmoid, _sigmoid_derivative),
+}
+
+
+class HamiltonianMLP(nn.Module):
+    """Scalar network H(x), x of shape ``(..., in_dim)``, with a hand-written differentiable input gradient.
+
+    :param in_dim: input size (2n for H(q, p); 2n + act_dim for INP-HGN's H(q, p, a)).
+    :param hidden_sizes: widths of the hidden layers. The paper does not give them; 2 x 128 is our choice.
+    :param activation: one of :data:`ACTIVATIONS` (smooth; softplus by default, as in HGN's public code).
+    """
+
+    def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...] = (128, 128), activation: str = "softplus") -> None:
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(
+                f"Unknown activation {activation!r}; the Hamiltonian needs a smooth one: {', '.join(ACTIVATIONS)}"
+            )
+        if not hidden_sizes:
+            raise ValueError("HamiltonianMLP needs at least one hidden layer (a linear H has a constant gradient)")
+        self.activation = activation
+        self._act, self._act_derivative = ACTIVATIONS[activation]
+        sizes = (in_dim, *hidden_sizes)
+        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(sizes))
+        self.out = nn.Linear(sizes[-1], 1)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """H(x): ``(..., in_dim) -> (...)``."""
+        h = x
+        for layer in self.hidden:
+            h = self._act(layer(h))
+        return self.out(h).squeeze(-1)
+
+    def value_and_gradient(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """H(x) ``(...)`` and dH/dx ``(..., in_dim)`` in one forward and one hand-written backward pass."""
+        pre_activations = []
+        h = x
+        for layer in self.hidden:
+            z = layer(h)
+            pre_activations.append(z)
+            h = self._act(z)
+        value = self.out(h).squeeze(-1)
+        # (1, width) -> broadcast against (..., width)
+        grad = self.out.weight
+        for layer, z in zip(reversed(self.hidden), reversed(pre_activations), strict=True):
+            # (..., width_l) @ (width_l, width_{l-1}) -> (..., width_{l-1})
+            grad = (grad * self._act_derivative(z)) @ layer.weight
+        return value, grad
+
+
+def autograd_input_gradient(function: Callable[[th.Tensor], th.Tensor], x: th.Tensor) -> th.Tensor:
+    """Reference dH/dx by ``torch.autograd.grad(create_graph=True)``, differentiable like the hand-written one."""
+    if not x.requires_grad:
+        x = x.detach().requires_grad_(True)
+    value = function(x)
+    (grad,) = th.autograd.grad(value.sum(), x, create_graph=True)
+    return grad
