@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(TORCH_VERSION)
 
-.PHONY: install system-deps run test lint format bench clean
+.PHONY: install system-deps run test lint format bench bench-supervised clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,10 @@ format: install
 
 bench: install
 	$(BIN)/python -m sb3_achgn.benchmarks.speed
+
+# The paper's Table 2 on this machine's budget (about an hour on 2 cores).
+bench-supervised: install
+	$(BIN)/python -m sb3_achgn.benchmarks.supervised --preset cpu --systems all --models all --jobs 2
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache

@@ -22,6 +22,7 @@ def test_input_gradient_equals_autograd(activation):
     assert value.shape == (5, 7) and grad.shape == x.shape
     th.testing.assert_close(value, net(x), rtol=0, atol=1e-12)
     th.testing.assert_close(grad, reference, rtol=0, atol=1e-8)
+    th.testing.assert_close(net.gradient(x), grad, rtol=0, atol=0)
     assert grad.abs().max() > 1e-3  # a gradient that is not trivially zero
 
 
@@ -33,7 +34,7 @@ def test_parameter_gradients_through_the_input_gradient_equal_autograd(activatio
 
     def parameter_gradients(use_reference: bool) -> list[th.Tensor]:
         net = network(activation)
-        grad = autograd_input_gradient(net, x) if use_reference else net.value_and_gradient(x)[1]
+        grad = autograd_input_gradient(net, x) if use_reference else net.gradient(x)
         loss = ((grad - target) ** 2).sum() + net(x).sum()
         return list(th.autograd.grad(loss, list(net.parameters())))
 

@@ -1,5 +1,10 @@
 """``python -m sb3_achgn.benchmarks.speed``: speed figures of benchmarks.md, as ratios measured side by side.
 
+Section ``world_model``: training throughput (transitions per second through a 16-step unroll, forward, backward
+and an Adam step) of AC-HGN with the hand-written Hamiltonian gradient, against the same model and batch with
+the autograd reference (``autograd.grad(create_graph=True)``), and optionally the hand-written one under
+``torch.compile`` (checked to agree with eager first); alternating in one process, medians over repeats.
+
 Section ``data``: environment steps per second of the batched generator (``mujoco.rollout``, all cores)
 against a Python loop over ``env.step`` (an env from ``gymnasium.make``, as a user makes it), on the same
 system, seed and kind of actions, alternating the two in one process; medians over repeats.
@@ -17,6 +22,7 @@ from rich.console import Console
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.world_model_speed import bench_world_model, world_model_markdown
 from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loop
 from sb3_achgn.data.preview import default_output, parse_systems
 
@@ -80,29 +86,46 @@ def data_markdown(rows: list[dict[str, Any]], settings: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.benchmarks.speed", description=__doc__.splitlines()[0])
-    parser.add_argument("--only", choices=["data"], default="data", help="which section to run")
-    parser.add_argument("--systems", default="all", help="'all' or a comma-separated list")
+    parser.add_argument("--only", choices=["all", "world_model", "data"], default="all", help="which section to run")
+    parser.add_argument("--systems", default="all", help="data section: 'all' or a comma-separated list")
     parser.add_argument("--batched-trajectories", type=int, default=256)
     parser.add_argument("--loop-trajectories", type=int, default=8)
     parser.add_argument("--length", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="MuJoCo rollout threads (default: all cores)")
+    parser.add_argument("--wm-system", default="cart2pole", help="world-model section: the system's sizes")
+    parser.add_argument("--wm-width", type=int, default=256)
+    parser.add_argument("--wm-batch", type=int, default=256)
+    parser.add_argument("--wm-unroll", type=int, default=16)
+    parser.add_argument("--wm-iterations", type=int, default=10, help="training steps per timed round")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time the hand-written gradient under torch.compile"
+    )
     parser.add_argument("--output", type=Path, default=None, help="folder for speed.json and speed.md")
     args = parser.parse_args(argv)
-    settings = {key: getattr(args, key) for key in ("batched_trajectories", "loop_trajectories", "length", "repeats")}
-    settings["threads"] = args.threads
     machine = machine_info()
-    rows = bench_data(
-        parse_systems(args.systems),
-        args.batched_trajectories,
-        args.loop_trajectories,
-        args.length,
-        args.repeats,
-        args.threads,
-    )
     command = command_line("sb3_achgn.benchmarks.speed", argv)
-    markdown = f"## Speed benchmark\n\n`{command}`\n\n{machine_line(machine)}\n\n{data_markdown(rows, settings)}"
-    report = {"command": command, "machine": machine, "data": {"settings": settings, "rows": rows}}
+    report: dict[str, Any] = {"command": command, "machine": machine}
+    sections = [f"## Speed benchmark\n\n`{command}`\n\n{machine_line(machine)}\n"]
+    if args.only in ("all", "world_model"):
+        report["world_model"] = bench_world_model(
+            args.wm_system, args.wm_width, args.wm_batch, args.wm_unroll, args.wm_iterations, args.repeats, args.compile
+        )
+        sections.append(world_model_markdown(report["world_model"]))
+    if args.only in ("all", "data"):
+        settings = {key: getattr(args, key) for key in ("batched_trajectories", "loop_trajectories", "length")}
+        settings.update(repeats=args.repeats, threads=args.threads)
+        rows = bench_data(
+            parse_systems(args.systems),
+            args.batched_trajectories,
+            args.loop_trajectories,
+            args.length,
+            args.repeats,
+            args.threads,
+        )
+        report["data"] = {"settings": settings, "rows": rows}
+        sections.append(data_markdown(rows, settings))
+    markdown = "\n".join(sections)
     json_path, _ = write_report(args.output or default_output("speed"), "speed", report, markdown)
     console = Console()
     console.print(markdown)

@@ -68,7 +68,8 @@ class HamiltonianMLP(nn.Module):
         self._act, self._act_derivative = ACTIVATIONS[activation]
         sizes = (in_dim, *hidden_sizes)
         self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(sizes))
-        self.out = nn.Linear(sizes[-1], 1)
+        # No output bias: H matters only through its gradient, and a constant would receive none.
+        self.out = nn.Linear(sizes[-1], 1, bias=False)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """H(x): ``(..., in_dim) -> (...)``."""
@@ -79,25 +80,36 @@ class HamiltonianMLP(nn.Module):
 
     def value_and_gradient(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """H(x) ``(...)`` and dH/dx ``(..., in_dim)`` in one forward and one hand-written backward pass."""
-        pre_activations = []
-        h = x
-        for layer in self.hidden:
-            z = layer(h)
-            pre_activations.append(z)
-            h = self._act(z)
-        value = self.out(h).squeeze(-1)
+        pre_activations = self._pre_activations(x)
+        value = self.out(self._act(pre_activations[-1])).squeeze(-1)
+        return value, self._backward(pre_activations)
+
+    def gradient(self, x: th.Tensor) -> th.Tensor:
+        """dH/dx ``(..., in_dim)`` alone: what the latent dynamics need (the last activation and H are skipped)."""
+        return self._backward(self._pre_activations(x))
+
+    def _pre_activations(self, x: th.Tensor) -> list[th.Tensor]:
+        """z_l of every hidden layer, each ``(..., width_l)``."""
+        pre_activations = [self.hidden[0](x)]
+        for layer in self.hidden[1:]:
+            pre_activations.append(layer(self._act(pre_activations[-1])))
+        return pre_activations
+
+    def _backward(self, pre_activations: list[th.Tensor]) -> th.Tensor:
         # (1, width) -> broadcast against (..., width)
         grad = self.out.weight
         for layer, z in zip(reversed(self.hidden), reversed(pre_activations), strict=True):
             # (..., width_l) @ (width_l, width_{l-1}) -> (..., width_{l-1})
             grad = (grad * self._act_derivative(z)) @ layer.weight
-        return value, grad
+        return grad
 
 
 def autograd_input_gradient(function: Callable[[th.Tensor], th.Tensor], x: th.Tensor) -> th.Tensor:
     """Reference dH/dx by ``torch.autograd.grad(create_graph=True)``, differentiable like the hand-written one."""
     if not x.requires_grad:
         x = x.detach().requires_grad_(True)
-    value = function(x)
-    (grad,) = th.autograd.grad(value.sum(), x, create_graph=True)
+    # Under no_grad (evaluation) the reference still needs a graph for its input gradient.
+    with th.enable_grad():
+        value = function(x)
+        (grad,) = th.autograd.grad(value.sum(), x, create_graph=True)
     return grad

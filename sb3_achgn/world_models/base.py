@@ -1,0 +1,150 @@
+"""The world-model contract that every model here honours, so one trainer, one evaluator and one Dyna loop serve all.
+
+Shapes (B = batch, T = steps, k = encoder frames, d = latent size of the model):
+
+- ``set_normalization(observations (N, obs_dim), actions (N, act_dim))``: per-dimension mean and standard deviation,
+  stored as registered buffers (``obs_mean``, ``obs_std``, ``act_mean``, ``act_std``), saved with the weights.
+- ``encode(observations (B, k, obs_dim)) -> latent (B, d)``: the latent state of the last of the first k observations
+  (k = ``n_encoder_frames``, 1 by default). Raw observation units in, model units out.
+- ``step(latent (B, d), action (B, act_dim)) -> latent (B, d)``: one env step of the latent dynamics.
+- ``decode(latent (B, d)) -> observation (B, obs_dim)``: back to raw observation units.
+- ``rollout(observations (B, k, obs_dim) or (B, obs_dim), actions (B, T, act_dim)) -> (B, T + 1, obs_dim)``: open loop
+  from the first observation(s) and the actions alone; entry 0 is the decoded initial state.
+- ``loss(observations (B, T + 1, obs_dim), actions (B, T, act_dim)) -> (scalar, {name: float})``: the training
+  objective on a window, and named metrics for logs (``world_model/<name>``).
+
+Every model takes ``(obs_dim, act_dim, dt)`` and keyword hyperparameters; ``config`` returns what rebuilds it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import torch as th
+from torch import nn
+
+from sb3_achgn.envs.systems import PhysicsSpec
+
+
+class WorldModel(nn.Module, ABC):
+    """Base class of the world models; its module docstring is the contract.
+
+    :param obs_dim: observation size.
+    :param act_dim: action size.
+    :param dt: environment time step in seconds.
+    :param physics_spec: the system's :class:`PhysicsSpec`, where the model needs one (LNN) or None.
+    :param n_encoder_frames: observations the encoder sees (k).
+    """
+
+    name: ClassVar[str] = ""
+    needs_physics_spec: ClassVar[bool] = False
+    default_learning_rate: ClassVar[float] = 1e-3
+    """What the trainer uses unless it is given a learning rate."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        dt: float,
+        physics_spec: PhysicsSpec | None = None,
+        n_encoder_frames: int = 1,
+    ) -> None:
+        super().__init__()
+        if dt <= 0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        self.obs_dim, self.act_dim, self.dt = obs_dim, act_dim, float(dt)
+        self.physics_spec = physics_spec
+        self.n_encoder_frames = n_encoder_frames
+        self.register_buffer("obs_mean", th.zeros(obs_dim))
+        self.register_buffer("obs_std", th.ones(obs_dim))
+        self.register_buffer("act_mean", th.zeros(act_dim))
+        self.register_buffer("act_std", th.ones(act_dim))
+        self._config: dict[str, Any] = {}
+
+    # -- normalization -------------------------------------------------------------------------------------------
+    @th.no_grad()
+    def set_normalization(self, observations: th.Tensor, actions: th.Tensor, min_std: float = 1e-3) -> None:
+        """Per-dimension statistics of ``observations (N, obs_dim)`` and ``actions (N, act_dim)``.
+
+        ``min_std`` keeps near-constant dimensions (a cos that hardly moves) from blowing up.
+        """
+        observations = th.as_tensor(observations, dtype=self.obs_mean.dtype).reshape(-1, self.obs_dim)
+        actions = th.as_tensor(actions, dtype=self.act_mean.dtype).reshape(-1, self.act_dim)
+        if not (th.isfinite(observations).all() and th.isfinite(actions).all()):
+            raise ValueError("normalization data contain NaN or inf")
+        self.obs_mean.copy_(observations.mean(0))
+        self.obs_std.copy_(observations.std(0).clamp_min(min_std))
+        self.act_mean.copy_(actions.mean(0))
+        self.act_std.copy_(actions.std(0).clamp_min(min_std))
+
+    def normalize_obs(self, obs: th.Tensor) -> th.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def denormalize_obs(self, obs: th.Tensor) -> th.Tensor:
+        return obs * self.obs_std + self.obs_mean
+
+    def normalize_act(self, action: th.Tensor) -> th.Tensor:
+        return (action - self.act_mean) / self.act_std
+
+    # -- the contract --------------------------------------------------------------------------------------------
+    @abstractmethod
+    def encode(self, observations: th.Tensor) -> th.Tensor:
+        """``(B, k, obs_dim) -> (B, d)``."""
+
+    @abstractmethod
+    def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """``(B, d), (B, act_dim) -> (B, d)``."""
+
+    @abstractmethod
+    def decode(self, latent: th.Tensor) -> th.Tensor:
+        """``(B, d) -> (B, obs_dim)`` in raw observation units."""
+
+    @abstractmethod
+    def loss(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
+        """Training objective on windows ``(B, T + 1, obs_dim)``, ``(B, T, act_dim)``."""
+
+    def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Open-loop prediction ``(B, T + 1, obs_dim)`` from the first observation(s) and actions (B, T, act_dim)."""
+        latent = self.encode(self._frames(observations))
+        predictions = [self.decode(latent)]
+        for t in range(actions.shape[1]):
+            latent = self.step(latent, actions[:, t])
+            predictions.append(self.decode(latent))
+        # T + 1 tensors (B, obs_dim) -> (B, T + 1, obs_dim)
+        return th.stack(predictions, 1)
+
+    # -- helpers -------------------------------------------------------------------------------------------------
+    def _frames(self, observations: th.Tensor) -> th.Tensor:
+        """The encoder's input ``(B, k, obs_dim)`` from ``(B, obs_dim)`` or a window ``(B, >= k, obs_dim)``."""
+        if observations.dim() == 2:
+            observations = observations[:, None]
+        if observations.shape[1] < self.n_encoder_frames:
+            raise ValueError(f"{self.name} encodes {self.n_encoder_frames} frames, got {observations.shape[1]}")
+        return observations[:, : self.n_encoder_frames]
+
+    def _check_window(self, observations: th.Tensor, actions: th.Tensor) -> None:
+        if observations.dim() != 3 or actions.dim() != 3 or observations.shape[1] != actions.shape[1] + 1:
+            raise ValueError(
+                f"windows must be observations (B, T + 1, {self.obs_dim}) and actions (B, T, {self.act_dim}); "
+                f"got {tuple(observations.shape)} and {tuple(actions.shape)}"
+            )
+        if observations.shape[-1] != self.obs_dim or actions.shape[-1] != self.act_dim:
+            raise ValueError(
+                f"{self.name} was built for obs_dim {self.obs_dim} and act_dim {self.act_dim}, got windows of "
+                f"{observations.shape[-1]} and {actions.shape[-1]}"
+            )
+        if not (th.isfinite(observations).all() and th.isfinite(actions).all()):
+            raise ValueError("the batch contains NaN or inf; check the data source (replay buffer, dataset)")
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """Everything :func:`sb3_achgn.world_models.make_world_model` needs to rebuild this model."""
+        return {
+            "name": self.name,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "dt": self.dt,
+            "system": self.physics_spec.name if self.physics_spec is not None else None,
+            "kwargs": dict(self._config),
+        }

@@ -1,0 +1,61 @@
+"""The paper's metric: open-loop mean absolute error over 32-step test windows, in raw observation units."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch as th
+
+from sb3_achgn.data.dataset import Windows
+from sb3_achgn.world_models.base import WorldModel
+
+
+@dataclass
+class EvalResult:
+    """MAE over windows with its 95% confidence interval, and the error at each predicted step.
+
+    :param mae: mean over windows, predicted steps 1..T and observation dimensions.
+    :param ci95: half-width of the normal 95% confidence interval of ``mae`` over windows (1.96 * sem).
+    :param per_step: ``(T,)`` MAE at each predicted step, averaged over windows and dimensions.
+    :param n_windows: how many windows were predicted.
+    """
+
+    mae: float
+    ci95: float
+    per_step: np.ndarray
+    n_windows: int
+
+
+@th.no_grad()
+def predict(model: WorldModel, windows: Windows, batch_size: int = 1024) -> np.ndarray:
+    """Open-loop predictions ``(W, T + 1, obs_dim)`` from each window's first observation(s) and its actions."""
+    parameter = next(model.parameters())
+    was_training = model.training
+    model.eval()
+    outputs = []
+    try:
+        for start in range(0, len(windows), batch_size):
+            obs = th.tensor(windows.observations[start : start + batch_size], dtype=parameter.dtype)
+            act = th.tensor(windows.actions[start : start + batch_size], dtype=parameter.dtype)
+            frames = obs[:, : model.n_encoder_frames].to(parameter.device)
+            outputs.append(model.rollout(frames, act.to(parameter.device)).cpu().double().numpy())
+    finally:
+        model.train(was_training)
+    return np.concatenate(outputs)
+
+
+def evaluate(model: WorldModel, windows: Windows, batch_size: int = 1024) -> EvalResult:
+    """Open-loop MAE of ``model`` on ``windows`` (the paper's Table 2 metric); step 0 (the encoded start) excluded."""
+    if len(windows) < 2:
+        raise ValueError("evaluate needs at least two windows for a confidence interval")
+    predictions = predict(model, windows, batch_size)
+    # (W, T + 1, obs_dim) -> errors of the predicted steps (W, T, obs_dim)
+    errors = np.abs(predictions[:, 1:] - windows.observations[:, 1:])
+    if not np.all(np.isfinite(errors)):
+        # A model that diverges within a window has an unbounded error there.
+        errors = np.where(np.isfinite(errors), errors, np.inf)
+    per_window = errors.mean(axis=(1, 2))
+    mae = float(per_window.mean())
+    sem = float(per_window.std(ddof=1) / np.sqrt(len(per_window))) if np.isfinite(mae) else float("inf")
+    return EvalResult(mae, 1.96 * sem, errors.mean(axis=(0, 2)), len(per_window))
