@@ -67,7 +67,7 @@ _TRAINER_FIELDS = ("gradient_steps", "batch_size", "learning_rate", "eval_every"
 
 @dataclass
 class CpuPreset:
-    """The default: the whole 7 systems x 6 models table on 2 CPU cores in about an hour."""
+    """The default: the whole 7 systems x 6 models table in about 35 minutes on 2 CPU cores with ``--jobs 2``."""
 
     train_trajectories: int = 300
     """Training trajectories per system, validation ones included (uniform random actions, env resets)."""
@@ -87,13 +87,13 @@ class CpuPreset:
     """Steps T of the training windows (the unroll the loss backpropagates through)."""
     window_stride: int = 4
     """Steps between the starts of consecutive training windows of a trajectory."""
-    gradient_steps: int = 1500
+    gradient_steps: int = 4000
     """Optimizer steps per model, the same for every model (fewer if early stopping triggers)."""
     batch_size: int = 64
     """Training windows per gradient step."""
     learning_rate: float | None = None
     """AdamW learning rate; unset: each model's recommended one (HGN family 3e-3, DNN 1e-3, LNN 3e-4)."""
-    eval_every: int = 250
+    eval_every: int = 500
     """Gradient steps between validation evaluations."""
     patience: int = 4
     """Validation evaluations without improvement before stopping early (0: never)."""
