@@ -5,7 +5,7 @@ VENV ?= .venv
 TORCH_VERSION ?= 2.13.0
 TORCH_SPEC ?= torch==$(TORCH_VERSION)
 EXTRAS ?= tests,notebooks
-RUN_DIR ?= runs/preview
+RUN_DIR ?= runs/achgn_dyna
 PYTEST_ARGS ?=
 
 BIN := $(VENV)/bin
@@ -37,7 +37,7 @@ system-deps:
 install: $(STAMP) system-deps
 
 run: install
-	$(BIN)/python -m sb3_achgn.data --systems all --output $(RUN_DIR)
+	$(BIN)/python -m sb3_achgn.dyna --env pendulum --output $(RUN_DIR)
 
 test: install
 	$(BIN)/ruff check .

@@ -7,4 +7,12 @@ from sb3_achgn.envs import SYSTEMS, get_physics_spec, make
 
 __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 
-__all__ = ["SYSTEMS", "__version__", "envs", "get_physics_spec", "make"]
+__all__ = ["SYSTEMS", "ACHGNDyna", "__version__", "envs", "get_physics_spec", "make"]
+
+
+def __getattr__(name: str):  # ACHGNDyna imports torch and SB3: load it on first use, not with the envs
+    if name == "ACHGNDyna":
+        from sb3_achgn.dyna import ACHGNDyna
+
+        return ACHGNDyna
+    raise AttributeError(f"module 'sb3_achgn' has no attribute {name!r}")

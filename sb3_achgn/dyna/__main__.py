@@ -1,0 +1,3 @@
+from sb3_achgn.dyna.quickstart import main
+
+main()

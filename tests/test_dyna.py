@@ -1,0 +1,187 @@
+"""ACHGNDyna on tiny budgets: it learns with every world model, saves and loads, mixes batches, fails clearly."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_achgn.dyna import ACHGNDyna, MixedSampler, WorldModelMismatchError
+from sb3_achgn.envs import get_physics_spec
+from sb3_achgn.world_models import UnsupportedSpaceError
+
+TINY_NETS = {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 4}
+FAST = dict(
+    learning_starts=50, batch_size=64, model_learning_starts=100, model_train_freq=100, model_gradient_steps=5,
+    model_batch_size=16, model_window=8, rollout_batch_size=16, rollout_horizon=2, seed=0,
+    policy_kwargs={"net_arch": [32, 32]},
+)  # fmt: skip
+
+
+def agent(env="pendulum", world_model="achgn", **kwargs) -> ACHGNDyna:
+    world_model_kwargs = {} if world_model in ("dnn", "lnn") else TINY_NETS
+    settings = {**FAST, **kwargs}
+    return ACHGNDyna("MlpPolicy", env, world_model=world_model, world_model_kwargs=world_model_kwargs, **settings)
+
+
+def parameters(module: th.nn.Module) -> list[th.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+@pytest.mark.parametrize(
+    ("env", "reward_source", "termination_source"),
+    [("pendulum", "env", "never"), ("Pendulum-v1", "learned", "never"), ("InvertedPendulum-v5", "learned", "learned")],
+)
+def test_learns_on_our_systems_and_gymnasium_tasks(env, reward_source, termination_source):
+    model = agent(env)
+    before = parameters(model.world_model)
+    model.learn(300)
+    assert model.reward_source == reward_source and model.termination_source == termination_source
+    assert model.imagined_buffer.size() > 0
+    assert any(not th.equal(a, b) for a, b in zip(before, model.world_model.parameters(), strict=True))
+    logged = model.logger.name_to_value
+    assert {"world_model/replay_mae", "dyna/imagined_transitions", "dyna/dropped_fraction"} <= set(logged)
+    assert 0.0 <= logged["dyna/dropped_fraction"] <= 1.0
+
+
+@pytest.mark.parametrize("world_model", ["achgn", "achgn_star", "hgn", "inp_hgn", "dnn", "lnn", "achgn_all"])
+def test_every_world_model_trains_inside_dyna(world_model):
+    model = agent("pendulum", world_model)
+    before = parameters(model.world_model)
+    model.learn(200)
+    assert model.world_model.name == world_model
+    assert any(not th.equal(a, b) for a, b in zip(before, model.world_model.parameters(), strict=True))
+
+
+def test_two_envs():
+    env = make_vec_env("sb3_achgn/Pendulum-v0", n_envs=2, seed=0)
+    model = agent(env)
+    model.learn(400)
+    assert model.replay_buffer.n_envs == 2 and model.imagined_buffer.size() > 0
+
+
+def test_imagined_rewards_are_the_systems_reward():
+    model = agent("cartpole")
+    model.learn(300)
+    buffer = model.imagined_buffer
+    n = buffer.size()
+    spec = get_physics_spec("cartpole")
+    obs, next_obs = buffer.observations[:n, 0], buffer.next_observations[:n, 0]
+    expected = spec.reward(obs, buffer.actions[:n, 0], next_obs)
+    np.testing.assert_allclose(buffer.rewards[:n, 0], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_a_given_reward_function_is_used():
+    def reward_fn(obs, action, next_obs):
+        return next_obs[:, 0] * 0 + 7.0
+
+    model = agent("Pendulum-v1", reward_fn=reward_fn)
+    model.learn(300)
+    assert model.reward_source == "reward_fn"
+    np.testing.assert_array_equal(model.imagined_buffer.rewards[: model.imagined_buffer.size()], 7.0)
+
+
+def test_learned_reward_head_fits_the_buffer():
+    model = agent("Pendulum-v1", model_gradient_steps=1)
+    model.learn(150)
+    batch = model.replay_buffer.sample(512)
+    obs, act, nxt = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
+
+    def error() -> float:
+        with th.no_grad():
+            return float(((model.reward_head(obs, act, nxt) - batch.rewards.flatten()) ** 2).mean())
+
+    start = error()
+    for _ in range(300):
+        model._train_heads()
+    assert error() < 0.3 * start
+
+
+def test_save_load_predicts_the_same_and_keeps_learning(tmp_path):
+    model = agent("pendulum")
+    model.learn(300)
+    model.save(tmp_path / "agent")
+    loaded = ACHGNDyna.load(tmp_path / "agent", env=model.get_env())
+    obs = np.random.default_rng(0).normal(size=(16, 3))
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    for a, b in zip(model.world_model.state_dict().values(), loaded.world_model.state_dict().values(), strict=True):
+        th.testing.assert_close(a, b, rtol=0, atol=0)  # weights, normalization and GECO state
+    before = parameters(loaded.world_model)
+    loaded.learn(300, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 600
+    assert any(not th.equal(a, b) for a, b in zip(before, loaded.world_model.parameters(), strict=True))
+    with pytest.raises(WorldModelMismatchError, match="world model 'achgn', not 'dnn'"):
+        ACHGNDyna.load(tmp_path / "agent", world_model="dnn")
+
+
+def test_same_seed_same_actions():
+    actions = []
+    for _ in range(2):
+        model = agent("acrobot")
+        model.learn(250)
+        actions.append(model.predict(np.ones((4, 6)), deterministic=True)[0])
+    np.testing.assert_array_equal(actions[0], actions[1])
+
+
+def test_mixed_batches_follow_real_ratio():
+    space = gym.spaces.Box(-1, 1, (2,))
+    real, imagined = ReplayBuffer(100, space, space), ReplayBuffer(100, space, space)
+    for buffer, value in ((real, 1.0), (imagined, -1.0)):
+        for _ in range(50):
+            buffer.add(np.full((1, 2), value), np.full((1, 2), value), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+    batch = MixedSampler(real, imagined, real_ratio=0.25).sample(64)
+    assert batch.observations.shape == (64, 2)
+    assert int((batch.observations[:, 0] > 0).sum()) == 16
+    assert MixedSampler(real, ReplayBuffer(10, space, space), 0.25).sample(8).observations.min() > 0  # none yet
+
+
+def test_unsupported_spaces_are_refused():
+    with pytest.raises(UnsupportedSpaceError, match="Discrete action spaces are not supported"):
+        ACHGNDyna("MlpPolicy", "CartPole-v1")
+
+    class ImageEnv(gym.Env):
+        observation_space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
+        action_space = gym.spaces.Box(-1, 1, (1,))
+
+    with pytest.raises(UnsupportedSpaceError, match="look like images"):
+        ACHGNDyna("MlpPolicy", ImageEnv())
+
+    class DictEnv(gym.Env):
+        observation_space = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (2,))})
+        action_space = gym.spaces.Box(-1, 1, (1,))
+
+    with pytest.raises(UnsupportedSpaceError, match="FlattenObservation"):
+        ACHGNDyna("MlpPolicy", DictEnv())
+
+
+def test_a_diverging_world_model_is_survived(monkeypatch):
+    model = agent("pendulum")
+    monkeypatch.setattr(model.world_model, "loss", lambda o, a: (th.tensor(float("nan"), requires_grad=True), {}))
+    model.world_model_trainer.config.max_consecutive_failures = 3
+    before = parameters(model.world_model)
+    model.learn(400)
+    assert model.num_timesteps == 400  # SAC kept learning
+    assert model.world_model_failures >= 1 and model.logger.name_to_value["world_model/diverged"] >= 1
+    for a, b in zip(before, model.world_model.parameters(), strict=True):
+        th.testing.assert_close(a, b.detach(), rtol=0, atol=0)  # the last good (here: initial) model is kept
+
+
+def test_quickstart_trains_evaluates_plots_and_saves(tmp_path, capsys):
+    from matplotlib.image import imread
+    from stable_baselines3.common.env_util import make_vec_env as make
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_achgn.dyna.quickstart import main
+
+    argv = ["--timesteps", "300", "--eval-freq", "150", "--learning-starts", "100", "--eval-episodes", "2"]
+    argv += ["--max-episode-steps", "100"]
+    result = main([*argv, "--env", "acrobot", "--output", str(tmp_path), "--no-progress"])
+    evaluations = np.load(tmp_path / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [150, 300]
+    assert imread(tmp_path / "learning_curve.png").std() > 0.01
+    loaded = ACHGNDyna.load(tmp_path / "model.zip")
+    env = make("sb3_achgn/Acrobot-v0", seed=2, env_kwargs={"max_episode_steps": 100})
+    returns, _ = evaluate_policy(loaded, env, n_eval_episodes=2, return_episode_rewards=True)
+    assert result["eval_mean"] == pytest.approx(np.mean(returns))  # the printed number is the saved agent's
+    assert f"{result['random_mean']:.1f}" in capsys.readouterr().out
