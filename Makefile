@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(TORCH_VERSION)
 
-.PHONY: install system-deps run test lint format bench bench-supervised clean
+.PHONY: install system-deps test-deps run test lint format bench bench-supervised clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -36,10 +36,23 @@ system-deps:
 
 install: $(STAMP) system-deps
 
+# The tuner's PostgreSQL tests start a throwaway server on loopback from Debian's postgresql package; without it
+# they skip, saying why. Installing it takes about 15 s; the package's own cluster is not used.
+test-deps:
+	@if ! command -v initdb >/dev/null && ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
+		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+			echo "Installing PostgreSQL for the tuner's storage tests"; \
+			(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+				postgresql) || echo "Could not install PostgreSQL; its tests will skip"; \
+		else \
+			echo "The tuner's PostgreSQL tests need PostgreSQL (sudo apt-get install postgresql); they skip without it"; \
+		fi; \
+	fi
+
 run: install
 	$(BIN)/python -m sb3_achgn.dyna --env pendulum --output $(RUN_DIR)
 
-test: install
+test: install test-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

@@ -185,3 +185,18 @@ def test_quickstart_trains_evaluates_plots_and_saves(tmp_path, capsys):
     returns, _ = evaluate_policy(loaded, env, n_eval_episodes=2, return_episode_rewards=True)
     assert result["eval_mean"] == pytest.approx(np.mean(returns))  # the printed number is the saved agent's
     assert f"{result['random_mean']:.1f}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("env", ["InvertedDoublePendulum-v5", "Reacher-v5"])
+def test_logs_to_csv_and_tensorboard_with_a_progress_bar(env, tmp_path, capsys):
+    from stable_baselines3.common.logger import configure
+
+    model = agent(env)
+    model.set_logger(configure(str(tmp_path), ["csv", "tensorboard"]))
+    model.learn(300, progress_bar=True)
+    with (tmp_path / "progress.csv").open() as file:
+        header = file.readline().strip().split(",")
+    assert {"world_model/replay_mae", "dyna/imagined_transitions", "dyna/horizon", "train/actor_loss"} <= set(header)
+    assert list(tmp_path.glob("events.out.tfevents.*"))
+    assert model.reward_source == "learned"  # Gymnasium's tasks offer no batched reward function
+    assert "300/300" in capsys.readouterr().out  # SB3's rich progress bar reached the end

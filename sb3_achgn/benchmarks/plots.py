@@ -6,11 +6,18 @@ import math
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+
+
+def subplots(*args: Any, figsize: tuple[float, float] | None = None, **kwargs: Any) -> tuple[Figure, Any]:
+    """``pyplot.subplots`` without pyplot: a Figure tied to no backend (``savefig`` works, nothing to close).
+
+    So importing the package in a notebook does not switch it off inline plotting, and no figure stays open.
+    """
+    figure = Figure(figsize=figsize)
+    return figure, figure.subplots(*args, **kwargs)
 
 
 def _positive(values: list[float | None]) -> np.ndarray:
@@ -31,8 +38,8 @@ def supervised_bar_chart(
     by_key = {(row["system"], row["model"]): row for row in rows}
     groups = [*systems, "overall"]
     width = 0.8 / len(models)
-    figure, axis = plt.subplots(figsize=(max(6.0, 1.1 * len(groups) * max(1, len(models)) / 3), 4.2))
-    colours = plt.get_cmap("tab10")
+    figure, axis = subplots(figsize=(max(6.0, 1.1 * len(groups) * max(1, len(models)) / 3), 4.2))
+    colours = colormaps.get_cmap("tab10")
     for i, model in enumerate(models):
         entries = [by_key[system, model] for system in systems] + [overall[model]]
         x = np.arange(len(groups)) + (i - (len(models) - 1) / 2) * width
@@ -50,7 +57,6 @@ def supervised_bar_chart(
     axis.legend(fontsize=8, ncols=min(len(models) + 1, 4))
     figure.tight_layout()
     figure.savefig(path, dpi=110)
-    plt.close(figure)
     return path
 
 
@@ -64,8 +70,8 @@ def error_per_step_plot(
     """One panel per system: MAE at each predicted step of the test windows, one line per model."""
     columns = min(4, len(systems))
     rows = math.ceil(len(systems) / columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 2.9 * rows), squeeze=False)
-    colours = plt.get_cmap("tab10")
+    figure, axes = subplots(rows, columns, figsize=(3.6 * columns, 2.9 * rows), squeeze=False)
+    colours = colormaps.get_cmap("tab10")
     for axis, system in zip(axes.flat, systems, strict=False):
         for i, model in enumerate(models):
             errors = _positive(list(per_step[system, model]))
@@ -79,5 +85,4 @@ def error_per_step_plot(
     axes.flat[0].legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(path, dpi=100)
-    plt.close(figure)
     return path

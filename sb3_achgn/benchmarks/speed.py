@@ -8,6 +8,9 @@ the autograd reference (``autograd.grad(create_graph=True)``), and optionally th
 Section ``data``: environment steps per second of the batched generator (``mujoco.rollout``, all cores)
 against a Python loop over ``env.step`` (an env from ``gymnasium.make``, as a user makes it), on the same
 system, seed and kind of actions, alternating the two in one process; medians over repeats.
+
+Section ``dyna`` (``dyna_speed``): ACHGNDyna's wall-clock per environment step against plain SAC's with the same
+settings, alternating rounds in one process, and the imagination throughput (imagined transitions per second).
 """
 
 from __future__ import annotations
@@ -18,10 +21,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch as th
 from rich.console import Console
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.dyna_speed import bench_dyna, dyna_markdown
 from sb3_achgn.benchmarks.world_model_speed import bench_world_model, world_model_markdown
 from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loop
 from sb3_achgn.data.preview import default_output, parse_systems
@@ -86,7 +91,7 @@ def data_markdown(rows: list[dict[str, Any]], settings: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.benchmarks.speed", description=__doc__.splitlines()[0])
-    parser.add_argument("--only", choices=["all", "world_model", "data"], default="all", help="which section to run")
+    parser.add_argument("--only", choices=["all", "world_model", "dyna", "data"], default="all", help="section to run")
     parser.add_argument("--systems", default="all", help="data section: 'all' or a comma-separated list")
     parser.add_argument("--batched-trajectories", type=int, default=256)
     parser.add_argument("--loop-trajectories", type=int, default=8)
@@ -101,8 +106,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--compile", action="store_true", help="also time the hand-written gradient under torch.compile"
     )
+    parser.add_argument("--dyna-system", default="pendulum", help="dyna section: the system")
+    parser.add_argument("--dyna-world-model", default="achgn", help="dyna section: ACHGNDyna's world model")
+    parser.add_argument("--dyna-steps", type=int, default=500, help="dyna section: environment steps per round")
+    parser.add_argument("--torch-threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--output", type=Path, default=None, help="folder for speed.json and speed.md")
     args = parser.parse_args(argv)
+    if args.torch_threads:
+        th.set_num_threads(args.torch_threads)
     machine = machine_info()
     command = command_line("sb3_achgn.benchmarks.speed", argv)
     report: dict[str, Any] = {"command": command, "machine": machine}
@@ -112,6 +123,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             args.wm_system, args.wm_width, args.wm_batch, args.wm_unroll, args.wm_iterations, args.repeats, args.compile
         )
         sections.append(world_model_markdown(report["world_model"]))
+    if args.only in ("all", "dyna"):
+        report["dyna"] = bench_dyna(args.dyna_system, args.dyna_world_model, args.dyna_steps, args.repeats)
+        sections.append(dyna_markdown(report["dyna"]))
     if args.only in ("all", "data"):
         settings = {key: getattr(args, key) for key in ("batched_trajectories", "loop_trajectories", "length")}
         settings.update(repeats=args.repeats, threads=args.threads)

@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+import yaml
 from rich.console import Console
 from rich.markdown import Markdown
 from tqdm.auto import tqdm
@@ -46,6 +47,7 @@ from sb3_achgn.benchmarks.supervised_results import (
 )
 from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
 from sb3_achgn.data.preview import default_output, parse_systems
+from sb3_achgn.envs.systems import find_system
 from sb3_achgn.world_models import (
     PAPER_MODELS,
     REGULARIZED_MODELS,
@@ -172,6 +174,22 @@ def parse_models(text: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def read_world_model_kwargs(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    """``(system, model) -> keywords`` from rl-zoo style YAML (``zoo_configs/``, ``python -m sb3_achgn.tune``'s
+    ``best.yml``): entries ``<env id or system>: {world_model: <name>, world_model_kwargs: {...}}``, other keys and
+    entries of other environments ignored."""
+    entries = yaml.safe_load(Path(path).read_text()) or {}
+    found = {}
+    for env, entry in entries.items() if isinstance(entries, dict) else ():
+        spec = find_system(str(env))
+        if spec is not None and isinstance(entry, dict) and "world_model" in entry:
+            kwargs = entry.get("world_model_kwargs") or {}
+            if not isinstance(kwargs, dict):
+                raise ValueError(f"{path}: world_model_kwargs of {env} must be a mapping, got {kwargs!r}")
+            found[spec.name, str(entry["world_model"])] = dict(kwargs)
+    return found
+
+
 def make_data(system: str, preset: CpuPreset) -> SystemData:
     """Generate one system's training, validation and test windows (once, for every model)."""
     dataset = generate_trajectories(system, preset.train_trajectories, preset.length, preset.seed)
@@ -187,11 +205,21 @@ def make_data(system: str, preset: CpuPreset) -> SystemData:
 
 
 def train_and_evaluate(
-    system: str, name: str, data: SystemData, preset: CpuPreset, device: str, progress: bool, output: Path
+    system: str,
+    name: str,
+    data: SystemData,
+    preset: CpuPreset,
+    device: str,
+    progress: bool,
+    output: Path,
+    model_kwargs: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], np.ndarray]:
-    """Train one model on one system's data, test it, save it; returns the results row and the per-step MAE."""
+    """Train one model on one system's data, test it, save it; returns the results row and the per-step MAE.
+
+    :param model_kwargs: the model's keywords on top of the registry's preset (e.g. tuned GECO thresholds).
+    """
     th.manual_seed(preset.seed)  # the same initialisation seed for every model
-    model = make_world_model(name, system=system)
+    model = make_world_model(name, system=system, **(model_kwargs or {}))
     shared = {key: getattr(preset, key) for key in _TRAINER_FIELDS}
     config = TrainerConfig(**shared, device=device, progress_bar=progress)
     trainer = WorldModelTrainer(model, config)
@@ -215,12 +243,23 @@ def train_and_evaluate(
 
 
 def run_system(
-    system: str, names: list[str], preset: CpuPreset, device: str, progress: bool, output: Path, threads: int
+    system: str,
+    names: list[str],
+    preset: CpuPreset,
+    device: str,
+    progress: bool,
+    output: Path,
+    threads: int,
+    model_kwargs: dict[tuple[str, str], dict[str, Any]] | None = None,
 ) -> list[tuple[dict[str, Any], np.ndarray]]:
     """All of one system's runs, in a worker process: the data once, then each model."""
     th.set_num_threads(threads)
     data = make_data(system, preset)
-    return [train_and_evaluate(system, name, data, preset, device, progress, output) for name in names]
+    kwargs = model_kwargs or {}
+    return [
+        train_and_evaluate(system, name, data, preset, device, progress, output, kwargs.get((system, name)))
+        for name in names
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -232,6 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--models", default="all", help="'all' (Table 2), 'regularized' (Table 3) or a list")
     parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/supervised-<time>)")
     parser.add_argument("--resume", action="store_true", help="skip the runs already in OUTPUT/results.csv")
+    parser.add_argument(
+        "--world-model-kwargs",
+        type=Path,
+        default=None,
+        metavar="YAML",
+        help="model keywords from rl-zoo style entries (<env id>: {world_model, world_model_kwargs}), such as "
+        "zoo_configs/ or the best.yml of python -m sb3_achgn.tune; applied to the runs of those systems and models",
+    )
     parser.add_argument("--device", default="cpu", help="torch device for training and testing")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--jobs", type=int, default=1, help="systems trained in parallel processes (default: 1)")
@@ -262,7 +309,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         parser.error(str(error))
     overrides = {spec.name: getattr(args, spec.name) for spec in fields(CpuPreset)}
     preset = PRESETS[args.preset](**{key: value for key, value in overrides.items() if value is not None})
-    settings = {"preset": args.preset, **asdict(preset)}
+    settings: dict[str, Any] = {"preset": args.preset, **asdict(preset)}
+    model_kwargs: dict[tuple[str, str], dict[str, Any]] = {}
+    if args.world_model_kwargs is not None:
+        try:
+            found = read_world_model_kwargs(args.world_model_kwargs)
+        except (OSError, ValueError, yaml.YAMLError) as error:
+            parser.error(f"--world-model-kwargs: {error}")
+        model_kwargs = {key: value for key, value in found.items() if key[0] in systems and key[1] in models}
+        if not model_kwargs:
+            entries = ", ".join(f"{system}/{model}" for system, model in found) or "none"
+            parser.error(f"{args.world_model_kwargs} has no entry for the runs asked for (its entries: {entries})")
+        settings["world_model_kwargs"] = {f"{system}/{model}": kw for (system, model), kw in model_kwargs.items()}
     output: Path = args.output or default_output("supervised")
     output.mkdir(parents=True, exist_ok=True)
     settings_path = output / "settings.json"
@@ -296,7 +354,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=args.jobs, mp_context=context) as pool:
             futures = [
-                pool.submit(run_system, system, names, preset, args.device, False, output, args.torch_threads)
+                pool.submit(
+                    run_system, system, names, preset, args.device, False, output, args.torch_threads, model_kwargs
+                )
                 for system, names in todo.items()
             ]
             for future in as_completed(futures):
@@ -308,7 +368,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             data = make_data(system, preset)
             for name in names:
                 bar.set_postfix_str(f"{system}/{name}")
-                record(*train_and_evaluate(system, name, data, preset, args.device, progress, output))
+                kwargs = model_kwargs.get((system, name))
+                record(*train_and_evaluate(system, name, data, preset, args.device, progress, output, kwargs))
     bar.close()
 
     rows = [done[system, model] for system in systems for model in models]

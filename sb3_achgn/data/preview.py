@@ -12,15 +12,12 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 from tqdm.auto import tqdm
 
+from sb3_achgn.benchmarks.plots import subplots
 from sb3_achgn.data.dataset import TrajectoryDataset
 from sb3_achgn.data.generate import generate_trajectories
 from sb3_achgn.envs import SYSTEMS, get_physics_spec, make
@@ -48,7 +45,7 @@ def draw(dataset: TrajectoryDataset, path: Path, trajectory: int = 0) -> Path:
     env.close()
 
     time_axis = np.arange(dataset.length + 1) * dataset.dt
-    figure, (image, coords) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [1, 1.6]})
+    figure, (image, coords) = subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [1, 1.6]})
     image.imshow(frame)
     image.set_axis_off()
     image.set_title(f"{spec.name} at t = {time_axis[-1]:.2f} s")
@@ -63,7 +60,6 @@ def draw(dataset: TrajectoryDataset, path: Path, trajectory: int = 0) -> Path:
     coords.legend(loc="best", fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=100)
-    plt.close(figure)
     return path
 
 

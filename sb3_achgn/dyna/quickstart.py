@@ -13,15 +13,12 @@ import csv
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
+from sb3_achgn.benchmarks.plots import subplots
 from sb3_achgn.data.preview import default_output
 from sb3_achgn.dyna.dyna import ACHGNDyna
 from sb3_achgn.envs.registration import resolve_env_id
@@ -57,7 +54,7 @@ def training_episodes(output: Path) -> tuple[np.ndarray, np.ndarray]:
 def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
     evaluations = np.load(output / "evaluations.npz")
     steps, results = evaluations["timesteps"], evaluations["results"]
-    figure, axis = plt.subplots(figsize=(7, 4))
+    figure, axis = subplots(figsize=(7, 4))
     mean, std = results.mean(1), results.std(1)
     axis.plot(steps, mean, "o-", label="ACHGNDyna, evaluation (deterministic)")
     axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
@@ -72,7 +69,6 @@ def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
     figure.tight_layout()
     path = output / "learning_curve.png"
     figure.savefig(path, dpi=100)
-    plt.close(figure)
     return path
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -125,8 +126,14 @@ class WorldModelTrainer:
         self._consecutive_failures = 0
         return metrics
 
-    def fit(self, train: Windows, val: Windows | None = None) -> TrainResult:
-        """Train for ``gradient_steps`` on random batches of ``train``; validate on ``val`` every ``eval_every``."""
+    def fit(
+        self, train: Windows, val: Windows | None = None, callback: Callable[[dict[str, Any]], None] | None = None
+    ) -> TrainResult:
+        """Train for ``gradient_steps`` on random batches of ``train``; validate on ``val`` every ``eval_every``.
+
+        :param callback: called after each validation with its history entry (``step``, ``val_mae`` and the step's
+            metrics); an exception it raises (such as ``optuna.TrialPruned``) ends training and propagates.
+        """
         cfg = self.config
         if len(train) == 0:
             raise ValueError("no training windows")
@@ -166,6 +173,8 @@ class WorldModelTrainer:
                 else:
                     bad_evals += 1
                 bar.set_postfix(val_mae=f"{mae:.4f}", best=f"{best_mae:.4f}")
+                if callback is not None:
+                    callback(history[-1])
                 if cfg.patience and bad_evals >= cfg.patience:
                     stopped_early = True
                     break

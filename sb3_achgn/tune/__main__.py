@@ -1,0 +1,3 @@
+from sb3_achgn.tune.tuner import main
+
+main()

@@ -1,0 +1,75 @@
+# ACHGNDyna hyperparameters in rl_zoo3's format, for `python -m sb3_achgn.train --algo achgn_dyna --env <name>`.
+#
+# ACHGNDyna is SAC plus a world model: the SAC keys of every entry equal those of the same entry in sac.yml
+# (tests/test_zoo.py checks it), so a comparison with plain SAC is fair. The Dyna keys are ACHGNDyna's defaults,
+# written out so that each run's config.yml records them; they are starting points, not tuned per system.
+# Override any key with `--hyperparams key:value` (e.g. `world_model:"'dnn'"`), the budget with `-n`.
+# PyYAML reads 1e5 as a string: such numbers need `!!float`.
+
+default: &dyna
+  # -- SAC (as in sac.yml)
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  learning_starts: 1000
+  # -- the world model and the Dyna loop
+  world_model: 'achgn'
+  world_model_kwargs:
+    latent_dim: 8
+    hidden_sizes: [128, 128]
+    hamiltonian_sizes: [128, 128]
+    k_reconstruction: 0.02
+    geco_kwargs:
+      alpha: 0.99
+      nu: 0.1
+  model_train_freq: 250
+  model_gradient_steps: 100
+  model_batch_size: 64
+  model_window: 16
+  model_learning_starts: 1000
+  rollout_horizon: 1
+  rollout_batch_size: 400
+  model_buffer_size: 5
+  real_ratio: 0.5
+
+# The seven systems (1000-step episodes, returns in [0, 1000]), keyed by their registered ids.
+sb3_achgn/Pendulum-v0:
+  <<: *dyna
+  n_timesteps: !!float 1e5
+
+sb3_achgn/Reacher-v0:
+  <<: *dyna
+  n_timesteps: !!float 1e5
+
+sb3_achgn/CartPole-v0:
+  <<: *dyna
+  n_timesteps: !!float 1e5
+
+sb3_achgn/Acrobot-v0:
+  <<: *dyna
+  n_timesteps: !!float 2e5
+
+sb3_achgn/Cart2Pole-v0:
+  <<: *dyna
+  n_timesteps: !!float 2e5
+
+sb3_achgn/Cart3Pole-v0:
+  <<: *dyna
+  n_timesteps: !!float 3e5
+
+sb3_achgn/Acro3Bot-v0:
+  <<: *dyna
+  n_timesteps: !!float 3e5
+
+# Gymnasium tasks: no physics spec, so imagined rewards come from a learned head (and, for the two MuJoCo tasks,
+# which terminate, terminations too).
+Pendulum-v1:
+  <<: *dyna
+  n_timesteps: !!float 2e4
+
+InvertedPendulum-v5:
+  <<: *dyna
+  n_timesteps: !!float 1e5
+
+InvertedDoublePendulum-v5:
+  <<: *dyna
+  n_timesteps: !!float 3e5
