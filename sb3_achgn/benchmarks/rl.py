@@ -333,11 +333,12 @@ def summarize(
         reached = [s for s in steps if s is not None]
         sac = groups.get((system, "sac"))
         ms = float(np.mean([r.ms_per_step for r in group]))
+        regret_mean, regret_ci = mean_ci(regrets)
+        final_mean, final_ci = mean_ci([final_return(r.eval_returns, last) for r in group])
         rows.append({
             "system": system, "algo": algo, "seeds": len(group), "best_return": float(best),
-            "regret": mean_ci(regrets)[0], "regret_ci95": mean_ci(regrets)[1], "regret_kind": regret,
-            "final_return": mean_ci([final_return(r.eval_returns, last) for r in group])[0],
-            "final_return_ci95": mean_ci([final_return(r.eval_returns, last) for r in group])[1],
+            "regret": regret_mean, "regret_ci95": regret_ci, "regret_kind": regret,
+            "final_return": final_mean, "final_return_ci95": final_ci,
             "threshold": threshold, "steps_to_threshold": steps, "reached": len(reached),
             "median_steps_to_threshold": float(np.median(reached)) if len(reached) == len(group) else None,
             "ms_per_step": ms,
@@ -358,6 +359,10 @@ def _number(value: float | None, digits: int = 1) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
 
+def _ratio(value: float | None) -> str:
+    return "—" if value is None else f"{value:.2f}x"
+
+
 def markdown_summary(rows: list[dict[str, Any]], command: str, machine: dict[str, Any]) -> str:
     kind = rows[0]["regret_kind"] if rows else "global"
     lines = [
@@ -374,7 +379,7 @@ def markdown_summary(rows: list[dict[str, Any]], command: str, machine: dict[str
             f"| {row['system']} | {row['algo']} | {row['seeds']} | {row['final_return']:.1f} ± "
             f"{row['final_return_ci95']:.1f} | {row['regret']:.2f} ± {row['regret_ci95']:.2f} | "
             f"{_number(row['threshold'], 0)} | {steps} | {row['ms_per_step']:.1f} | "
-            f"{_number(row['ms_per_step_vs_sac'], 2)}x |"
+            f"{_ratio(row['ms_per_step_vs_sac'])} |"
         )
     return "\n".join(lines) + "\n"
 
