@@ -110,17 +110,44 @@ def test_smoke_benchmark_end_to_end_and_resume(tmp_path, capsys):
     assert "2 already finished, 0 to run" in capsys.readouterr().out
     assert [path.stat().st_mtime_ns for path in csvs] == stamps
 
+    # Started again with another budget: refused, naming the difference; nothing rewritten, settings.json included.
+    settings = (tmp_path / "settings.json").read_text()
+    with pytest.raises(ValueError, match=r"timesteps 300 \(asked: 400\).*another --output"):
+        rl.main([*argv[:3], "400", *argv[4:]])
+    with pytest.raises(ValueError, match=r"eval_episodes 1 \(asked: 2\)"):
+        rl.main([*argv, "--eval-episodes", "2"])
+    assert (tmp_path / "settings.json").read_text() == settings
+    assert [path.stat().st_mtime_ns for path in csvs] == stamps
+
 
 def test_same_seed_same_run(tmp_path):
     preset = rl.PRESETS["smoke"]
-    preset = rl.replace(preset, timesteps=200, eval_freq=100)
+    preset = rl.replace(preset, timesteps=10_000, system_timesteps={"pendulum": 200}, eval_freq=100)
     first = rl.run_one("pendulum", "sac", 3, preset, tmp_path / "a")
     second = rl.run_one("pendulum", "sac", 3, preset, tmp_path / "b")
-    assert first["timesteps"] == second["timesteps"]
+    assert first["timesteps"] == second["timesteps"] == 200  # the system's own budget
     a = rl.read_run(rl.run_path(tmp_path / "a", "pendulum", "sac", 3))
     b = rl.read_run(rl.run_path(tmp_path / "b", "pendulum", "sac", 3))
     np.testing.assert_array_equal(a.eval_returns, b.eval_returns)
     np.testing.assert_array_equal(a.episode_returns, b.episode_returns)
+    assert a.eval_steps.tolist() == [100, 200]
+
+
+def test_per_system_budgets():
+    def preset(*argv):
+        return rl.preset_from_args(rl.build_parser().parse_args(["--preset", "cpu", *argv]))
+
+    cpu = preset()
+    assert [cpu.steps_for(s) for s in ("pendulum", "reacher", "cartpole")] == [20_000, 10_000, 10_000]
+    assert preset("--timesteps", "500").steps_for("pendulum") == 500  # --timesteps: every system
+    both = preset("--system-timesteps", "reacher=300", "--system-timesteps", "cartpole=400")
+    assert [both.steps_for(s) for s in ("pendulum", "reacher", "cartpole")] == [20_000, 300, 400]
+    with pytest.raises(ValueError, match="SYSTEM=STEPS"):
+        preset("--system-timesteps", "reacher=many")
+    with pytest.raises(ValueError, match="'acrobot', which is not among the systems"):
+        preset("--system-timesteps", "acrobot=300")
+    # The preset's own pendulum budget does not get in the way of a run without the pendulum.
+    assert preset("--systems", "reacher", "--system-timesteps", "reacher=300").steps_for("reacher") == 300
 
 
 def test_checkpoints_take_each_seeds_last_evaluation_before_them():

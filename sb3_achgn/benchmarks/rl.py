@@ -65,7 +65,7 @@ class RLPreset:
     seeds: tuple[int, ...]
     """One run per seed and (system, algorithm)."""
     timesteps: int
-    """Environment steps per run."""
+    """Environment steps per run (systems not in ``system_timesteps``)."""
     eval_freq: int
     """Environment steps between evaluations."""
     eval_episodes: int
@@ -78,6 +78,12 @@ class RLPreset:
     """SAC keywords shared by every algorithm (ACHGNDyna is SAC plus its own)."""
     dyna_kwargs: dict[str, Any] = field(default_factory=dict)
     """ACHGNDyna keywords for every Dyna algorithm."""
+    system_timesteps: dict[str, int] = field(default_factory=dict)
+    """Per-system budgets that replace ``timesteps`` (every algorithm of a system gets the same)."""
+
+    def steps_for(self, system: str) -> int:
+        """The environment steps of each run on ``system``."""
+        return int(self.system_timesteps.get(system, self.timesteps))
 
 
 PRESETS: dict[str, RLPreset] = {
@@ -87,10 +93,11 @@ PRESETS: dict[str, RLPreset] = {
         learning_starts=100, max_episode_steps=100,
         dyna_kwargs={"model_train_freq": 100, "model_gradient_steps": 5, "rollout_batch_size": 32},
     ),
-    # This machine (2 cores): three of the seven systems, the algorithms the issue names, three seeds.
+    # This machine (2 cores): three of the seven systems, the algorithms the issue names, three seeds. The swing-up
+    # pendulum learns nothing in 10k steps, so it gets 20k; reacher and cartpole get 10k (27 runs: about 1 h 40 min).
     "cpu": RLPreset(
         systems=("pendulum", "reacher", "cartpole"), algos=("sac", "achgn", "dnn"), seeds=(0, 1, 2),
-        timesteps=20_000, eval_freq=2500, eval_episodes=3,
+        timesteps=10_000, eval_freq=2500, eval_episodes=3, system_timesteps={"pendulum": 20_000},
     ),
     # The paper's scale (a GPU and days): every system and every world model.
     "paper": RLPreset(
@@ -155,6 +162,7 @@ def run_one(
         dyna = {"model_learning_starts": preset.learning_starts, **preset.dyna_kwargs}
         model = ACHGNDyna("MlpPolicy", env, device="cpu", world_model=name, **kwargs, **dyna, **extra)
 
+    timesteps = preset.steps_for(system)
     rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)
 
     class Recorder(BaseCallback):
@@ -181,12 +189,12 @@ def run_one(
             for info in self.locals["infos"]:
                 if "episode" in info:
                     rows.append(("episode", self.num_timesteps, float(info["episode"]["r"]), 0.0, self.wall()))
-            if self.num_timesteps % preset.eval_freq == 0 or self.num_timesteps == preset.timesteps:
+            if self.num_timesteps % preset.eval_freq == 0 or self.num_timesteps == timesteps:
                 self.evaluate()
             return True
 
     recorder = Recorder()
-    model.learn(preset.timesteps, callback=recorder, progress_bar=progress)
+    model.learn(timesteps, callback=recorder, progress_bar=progress)
     train_seconds = recorder.wall()
     model_error = None if name == "sac" else replay_model_error(model, seed)
     path = run_path(output, system, algo, seed)
@@ -196,10 +204,10 @@ def run_one(
         writer.writerow(["kind", "timestep", "return", "return_std", "wall_s"])
         writer.writerows(rows)
     summary = {
-        "system": system, "env_id": env_id, "algo": algo, "seed": seed, "timesteps": preset.timesteps,
+        "system": system, "env_id": env_id, "algo": algo, "seed": seed, "timesteps": timesteps,
         "train_seconds": train_seconds, "eval_seconds": recorder.eval_seconds,
-        "ms_per_step": 1000.0 * train_seconds / preset.timesteps, "torch_threads": torch_threads,
-        "preset": {k: v for k, v in asdict(preset).items() if k not in ("systems", "algos", "seeds")},
+        "ms_per_step": 1000.0 * train_seconds / timesteps, "torch_threads": torch_threads,
+        "preset": {k: v for k, v in asdict(preset).items() if k not in RUN_INDEPENDENT},
         "world_model_failures": getattr(model, "world_model_failures", None),
         "world_model_replay_mae": model_error,
     }  # fmt: skip
@@ -207,6 +215,25 @@ def run_one(
     temporary.write_text(json.dumps(summary, indent=2) + "\n")
     temporary.replace(path.with_suffix(".json"))  # the JSON, written last, marks the run finished
     return summary
+
+
+#: Preset fields that do not change what one run does (a finished run is reused whatever they are).
+RUN_INDEPENDENT = ("systems", "algos", "seeds", "timesteps", "system_timesteps")
+#: The fields a finished run must share with the preset to be reused.
+RUN_SETTINGS = ("eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs")
+
+
+def check_finished_run(path: Path, preset: RLPreset, system: str) -> None:
+    """Raise if the finished run at ``path`` was made with other settings than ``preset`` asks for ``system``."""
+    meta = json.loads(path.with_suffix(".json").read_text())
+    recorded = {"timesteps": meta["timesteps"], **{k: meta["preset"].get(k) for k in RUN_SETTINGS}}
+    wanted = {"timesteps": preset.steps_for(system), **{k: getattr(preset, k) for k in RUN_SETTINGS}}
+    differ = [f"{key} {recorded[key]!r} (asked: {wanted[key]!r})" for key in wanted if recorded[key] != wanted[key]]
+    if differ:
+        raise ValueError(
+            f"the finished run {path.with_suffix('.json')} was made with other settings: {'; '.join(differ)}. "
+            "Give another --output, or the same settings to resume"
+        )
 
 
 def replay_model_error(model: Any, seed: int, n_windows: int = 256, steps: int = 32) -> dict[str, float] | None:
@@ -488,7 +515,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--systems", help="comma-separated short names or Gymnasium ids (default: the preset's)")
     parser.add_argument("--algos", help="comma-separated: sac, achgn, achgn_star, dnn, lnn, hgn, name[key=value]")
     parser.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
-    parser.add_argument("--timesteps", type=int)
+    parser.add_argument("--timesteps", type=int, help="steps per run on every system (replaces per-system budgets)")
+    parser.add_argument(
+        "--system-timesteps", action="append", default=[], metavar="SYSTEM=STEPS",
+        help="the budget of one system (repeatable); every algorithm on it gets the same",
+    )  # fmt: skip
     parser.add_argument("--eval-freq", type=int)
     parser.add_argument("--eval-episodes", type=int)
     parser.add_argument("--learning-starts", type=int)
@@ -516,6 +547,16 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
     for name in ("timesteps", "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
+    if args.timesteps is not None:
+        changes["system_timesteps"] = {}
+    if args.system_timesteps:
+        budgets = dict(changes.get("system_timesteps", preset.system_timesteps))
+        for item in args.system_timesteps:
+            system, sep, value = item.partition("=")
+            if not sep or not value.strip().isdigit() or int(value) <= 0:
+                raise ValueError(f"cannot read --system-timesteps {item!r}: write SYSTEM=STEPS, e.g. pendulum=20000")
+            budgets[system.strip()] = int(value)
+        changes["system_timesteps"] = budgets
     if args.sac_kwargs is not None:
         changes["sac_kwargs"] = args.sac_kwargs
     if args.dyna_kwargs is not None:
@@ -525,6 +566,11 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
         raise ValueError("nothing to run: give at least one system, one algorithm and one seed")
     for system in preset.systems:
         resolve_env_id(system)  # an unknown name fails here, before any process starts
+    for system in (item.partition("=")[0].strip() for item in args.system_timesteps):
+        if system not in preset.systems:
+            raise ValueError(
+                f"--system-timesteps names {system!r}, which is not among the systems {', '.join(preset.systems)}"
+            )
     for algo in preset.algos:
         parse_algo(algo)
     return preset
@@ -543,13 +589,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.report_only and settings.exists():  # the report names the command that ran the runs
         command = json.loads(settings.read_text())["command"]
     if not args.report_only:
-        output.mkdir(parents=True, exist_ok=True)
+        jobs = []
+        for system in preset.systems:
+            for seed in preset.seeds:
+                for algo in preset.algos:
+                    path = run_path(output, system, algo, seed)
+                    if path.with_suffix(".json").exists():
+                        check_finished_run(path, preset, system)
+                    else:
+                        jobs.append((system, algo, seed, preset, output, args.torch_threads))
+        output.mkdir(parents=True, exist_ok=True)  # after the check: a refused resume leaves settings.json as it was
         settings.write_text(json.dumps({"command": command, **asdict(preset)}, indent=2) + "\n")
-        jobs = [
-            (system, algo, seed, preset, output, args.torch_threads)
-            for system in preset.systems for seed in preset.seeds for algo in preset.algos
-            if not run_path(output, system, algo, seed).with_suffix(".json").exists()
-        ]  # fmt: skip
         total = len(preset.systems) * len(preset.algos) * len(preset.seeds)
         print(f"RL benchmark: {total} runs, {total - len(jobs)} already finished, {len(jobs)} to run -> {output}")
         # Each run in a fresh process (max_tasks_per_child=1): no state leaks between runs, and a crash is one run's.
