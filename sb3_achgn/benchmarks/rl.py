@@ -86,6 +86,10 @@ class RLPreset:
         return int(self.system_timesteps.get(system, self.timesteps))
 
 
+#: The preset fields that shape one run besides its budget (recorded in its JSON; a resume must match them).
+RUN_SETTINGS = ("eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs")
+
+
 PRESETS: dict[str, RLPreset] = {
     # A few hundred steps on short episodes: the benchmark's own test.
     "smoke": RLPreset(
@@ -207,7 +211,7 @@ def run_one(
         "system": system, "env_id": env_id, "algo": algo, "seed": seed, "timesteps": timesteps,
         "train_seconds": train_seconds, "eval_seconds": recorder.eval_seconds,
         "ms_per_step": 1000.0 * train_seconds / timesteps, "torch_threads": torch_threads,
-        "preset": {k: v for k, v in asdict(preset).items() if k not in RUN_INDEPENDENT},
+        "preset": {k: getattr(preset, k) for k in RUN_SETTINGS},
         "world_model_failures": getattr(model, "world_model_failures", None),
         "world_model_replay_mae": model_error,
     }  # fmt: skip
@@ -215,12 +219,6 @@ def run_one(
     temporary.write_text(json.dumps(summary, indent=2) + "\n")
     temporary.replace(path.with_suffix(".json"))  # the JSON, written last, marks the run finished
     return summary
-
-
-#: Preset fields that do not change what one run does (a finished run is reused whatever they are).
-RUN_INDEPENDENT = ("systems", "algos", "seeds", "timesteps", "system_timesteps")
-#: The fields a finished run must share with the preset to be reused.
-RUN_SETTINGS = ("eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs")
 
 
 def check_finished_run(path: Path, preset: RLPreset, system: str) -> None:
@@ -547,15 +545,19 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
     for name in ("timesteps", "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
-    if args.timesteps is not None:
-        changes["system_timesteps"] = {}
-    if args.system_timesteps:
-        budgets = dict(changes.get("system_timesteps", preset.system_timesteps))
+    if args.timesteps is not None or args.system_timesteps:
+        # --timesteps replaces every per-system budget; --system-timesteps then sets some again.
+        budgets = {} if args.timesteps is not None else dict(preset.system_timesteps)
+        systems = changes.get("systems", preset.systems)
         for item in args.system_timesteps:
-            system, sep, value = item.partition("=")
-            if not sep or not value.strip().isdigit() or int(value) <= 0:
+            system, sep, value = (part.strip() for part in item.partition("="))
+            if not sep or not value.isdigit() or int(value) <= 0:
                 raise ValueError(f"cannot read --system-timesteps {item!r}: write SYSTEM=STEPS, e.g. pendulum=20000")
-            budgets[system.strip()] = int(value)
+            if system not in systems:
+                raise ValueError(
+                    f"--system-timesteps names {system!r}, which is not among the systems {', '.join(systems)}"
+                )
+            budgets[system] = int(value)
         changes["system_timesteps"] = budgets
     if args.sac_kwargs is not None:
         changes["sac_kwargs"] = args.sac_kwargs
@@ -566,11 +568,6 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
         raise ValueError("nothing to run: give at least one system, one algorithm and one seed")
     for system in preset.systems:
         resolve_env_id(system)  # an unknown name fails here, before any process starts
-    for system in (item.partition("=")[0].strip() for item in args.system_timesteps):
-        if system not in preset.systems:
-            raise ValueError(
-                f"--system-timesteps names {system!r}, which is not among the systems {', '.join(preset.systems)}"
-            )
     for algo in preset.algos:
         parse_algo(algo)
     return preset
