@@ -72,6 +72,22 @@ def test_imagined_rewards_are_the_systems_reward():
     np.testing.assert_allclose(buffer.rewards[:n, 0], expected, rtol=1e-5, atol=1e-6)
 
 
+def test_imagination_decodes_changes_since_the_branch():
+    """With delta decoding an imagined next observation is x + d(step(s, a)) - d(s), s the encoded real x."""
+    model = agent("pendulum", rollout_horizon=1)
+    model.learn(200)
+    assert model.world_model.decoding == "delta"
+    model.imagined_buffer.reset()
+    model._imagine()
+    n = model.imagined_buffer.size()
+    obs = th.as_tensor(model.imagined_buffer.observations[:n, 0]).float()
+    actions = th.as_tensor(model.imagined_buffer.actions[:n, 0]).float()
+    with th.no_grad():
+        latent = model.world_model.encode(obs[:, None])
+        change = model.world_model.decode(model.world_model.step(latent, actions)) - model.world_model.decode(latent)
+    np.testing.assert_allclose(model.imagined_buffer.next_observations[:n, 0], obs + change, rtol=1e-5, atol=1e-5)
+
+
 def test_a_given_reward_function_is_used():
     def reward_fn(obs, action, next_obs):
         return next_obs[:, 0] * 0 + 7.0

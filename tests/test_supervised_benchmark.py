@@ -170,3 +170,34 @@ def test_every_preset_field_is_a_flag_with_help():
         assert supervised.PRESETS[name]().gradient_steps > 0
     for field in fields(supervised.CpuPreset):
         assert field.name in flags and field.name in docs and docs[field.name] in flags[field.name].help
+
+
+def test_energy_diagnostic_of_the_hamiltonian_models(tmp_path):
+    """Whole-range data; energy.csv holds each Hamiltonian model's rho and forces, matching the diagnostics."""
+    from sb3_achgn.world_models.diagnostics import energy_rank_correlation
+
+    models = ["dnn_residual", "achgn", "achgn_paper"]
+    run(tmp_path, ["pendulum"], models, "--initial-states", "whole_range")
+    settings = (tmp_path / "settings.json").read_text()
+    assert '"initial_states": "whole_range"' in settings
+    rows = {row["model"]: row for row in read_csv(tmp_path / "energy.csv")}
+    assert set(rows) == {"achgn", "achgn_paper"}  # the DNN has no Hamiltonian
+    assert float(rows["achgn"]["zero_action_force"]) == 0.0  # the zero-force embedding, the default
+    assert float(rows["achgn_paper"]["zero_action_force"]) > 0.0
+    model = load_world_model(tmp_path / "models" / "pendulum_achgn.pt")
+    assert float(rows["achgn"]["rho"]) == pytest.approx(energy_rank_correlation(model, "pendulum").rho, abs=1e-12)
+    assert (tmp_path / "energy.png").stat().st_size > 0
+    assert "Is the learned H an energy?" in (tmp_path / "table.md").read_text()
+
+
+def test_whole_range_data_swing_and_paper_data_rest():
+    preset = supervised.SmokePreset(train_trajectories=4, length=50, test_trajectories=4, test_length=50)
+    paper = supervised.make_data("pendulum", preset)
+    whole = supervised.make_data(
+        "pendulum", supervised.SmokePreset(**{**preset.__dict__, "initial_states": "whole_range"})
+    )
+    # cos q of the first observation: about -1 at rest below the pivot; spread over [-1, 1] on the whole range
+    assert np.all(paper.test.observations[:, 0, 0] < -0.99)
+    assert whole.test.observations[:, 0, 0].min() < 0 < whole.test.observations[:, 0, 0].max()
+    with pytest.raises(ValueError, match="initial_states must be one of"):
+        supervised.make_data("pendulum", supervised.SmokePreset(initial_states="everywhere"))

@@ -8,6 +8,7 @@ installs it where it can) and are skipped, with the reason printed, where its bi
 from __future__ import annotations
 
 import csv
+import functools
 import glob
 import inspect
 import os
@@ -30,7 +31,7 @@ from sb3_achgn.benchmarks.supervised import read_world_model_kwargs
 from sb3_achgn.dyna import ACHGNDyna
 from sb3_achgn.tune import SearchSpace, StorageError, main, open_storage, world_model_entry
 from sb3_achgn.tune import objectives as objectives_module
-from sb3_achgn.world_models import make_world_model
+from sb3_achgn.world_models import TrainerConfig, make_world_model
 
 TINY = ["--env", "pendulum", "--preset", "smoke", "--set", "gradient_steps=20", "--set", "eval_every=10"]
 """Trials of about a second: the smoke data, 20 gradient steps, validation at steps 10 and 20."""
@@ -100,6 +101,9 @@ def test_a_study_prunes_records_failures_and_writes_the_best(
         return model
 
     monkeypatch.setattr(objectives_module, "make_world_model", make_failing_model)
+    # Trial 3 gives up after 5 NaN steps, before its first validation at step 10 could prune it instead.
+    impatient = functools.partial(TrainerConfig, max_consecutive_failures=5)
+    monkeypatch.setattr(objectives_module, "TrainerConfig", impatient)
     output = tmp_path / "run"
     argv = [*TINY, "--n-trials", "8", "--pruner-startup-trials", "1", "--seed", "3", "--output", str(output)]
     result = main([*argv, "--no-progress"])

@@ -252,5 +252,5 @@ def test_tensorboard_logging_writes_world_model_scalars(tmp_path, windows):
 def test_action_embedding_can_start_at_zero():
     model = build("achgn", action_init_scale=0.0)
     inputs = th.randn(7, 5 + 1)
-    th.testing.assert_close(model.action_embedding(inputs), th.zeros(7, 4), rtol=0, atol=0)
-    assert build("achgn").action_embedding(inputs).abs().max() > 1e-3
+    th.testing.assert_close(model.force(inputs[:, :3], inputs[:, 3:] + 1.0), th.zeros(7, 4), rtol=0, atol=0)
+    assert build("achgn").force(inputs[:, :3], inputs[:, 3:] + 1.0).abs().max() > 1e-3

@@ -1,14 +1,19 @@
-"""Figures of the benchmarks: the supervised MAE bar chart (like the paper's Figure 2) and the error per step."""
+"""Figures of the benchmarks: the supervised MAE bar chart (like the paper's Figure 2), the error per step, and the
+learned Hamiltonian against the true energy."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
+
+if TYPE_CHECKING:
+    from sb3_achgn.world_models.diagnostics import EnergyRankCorrelation
 
 
 def subplots(*args: Any, figsize: tuple[float, float] | None = None, **kwargs: Any) -> tuple[Figure, Any]:
@@ -83,6 +88,41 @@ def error_per_step_plot(
     for axis in axes.flat[len(systems) :]:
         axis.set_axis_off()
     axes.flat[0].legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    return path
+
+
+def energy_correlation_plot(
+    results: Sequence[EnergyRankCorrelation], path: Path, labels: Sequence[str] | None = None
+) -> Path:
+    """One panel per result: each trajectory's mean learned H (error bars: its std along the trajectory) against its
+    true energy, titled with the model (or its entry of ``labels``), the system and Spearman's rho
+    (:func:`sb3_achgn.world_models.diagnostics.energy_rank_correlation`)."""
+    if not results:
+        raise ValueError("no results to plot")
+    if labels is not None and len(labels) != len(results):
+        raise ValueError(f"{len(labels)} labels for {len(results)} results")
+    labels = [result.model for result in results] if labels is None else list(labels)
+    columns = min(4, len(results))
+    rows = math.ceil(len(results) / columns)
+    figure, axes = subplots(rows, columns, figsize=(3.6 * columns, 3.1 * rows), squeeze=False)
+    for axis, result, label in zip(axes.flat, results, labels, strict=False):
+        order = np.argsort(result.true_energy)
+        axis.errorbar(
+            result.true_energy[order],
+            result.mean_hamiltonian[order],
+            yerr=result.std_hamiltonian[order],
+            fmt="o-",
+            markersize=3,
+            linewidth=0.8,
+            capsize=2,
+        )
+        axis.set_title(f"{label} on {result.system}: Spearman $\\rho$ = {result.rho:+.2f}", fontsize=9)
+        axis.set_xlabel("true energy E (J)")
+        axis.set_ylabel("learned H (mean, std)")
+    for axis in axes.flat[len(results) :]:
+        axis.set_axis_off()
     figure.tight_layout()
     figure.savefig(path, dpi=100)
     return path

@@ -5,6 +5,13 @@ and an Adam step) of AC-HGN with the hand-written Hamiltonian gradient, against 
 the autograd reference (``autograd.grad(create_graph=True)``), and optionally the hand-written one under
 ``torch.compile`` (checked to agree with eager first); alternating in one process, medians over repeats.
 
+Section ``ensemble``: wall-clock per gradient step of a :class:`WorldModelEnsemble` of 7 members (each its own batch)
+against one member with the same batch, against 7 separate members stepped one after another, and against one member
+on all 7 batches at once (the same arithmetic, dense), for AC-HGN and ``dnn_residual``; alternating rounds in one
+process, medians over repeats. Then what the ensemble is for: one model and an ensemble of 7 (5 elites) fitted alike
+on pendulum data from whole-range initial states, and their held-out open-loop MAE (``--ens-accuracy-steps 0`` skips
+it).
+
 Section ``data``: environment steps per second of the batched generator (``mujoco.rollout``, all cores)
 against a Python loop over ``env.step`` (an env from ``gymnasium.make``, as a user makes it), on the same
 system, seed and kind of actions, alternating the two in one process; medians over repeats.
@@ -27,9 +34,19 @@ from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
 from sb3_achgn.benchmarks.dyna_speed import bench_dyna, dyna_markdown
-from sb3_achgn.benchmarks.world_model_speed import bench_world_model, world_model_markdown
+from sb3_achgn.benchmarks.world_model_speed import (
+    bench_ensemble,
+    bench_ensemble_accuracy,
+    bench_world_model,
+    ensemble_accuracy_markdown,
+    ensemble_markdown,
+    world_model_markdown,
+)
 from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loop
 from sb3_achgn.data.preview import default_output, parse_systems
+
+SECTIONS = ("world_model", "ensemble", "dyna", "data")
+"""The report's sections, in order; ``--only`` picks one."""
 
 
 def steps_per_second(generator: Any, system: str, n_trajectories: int, length: int, **kwargs: Any) -> float:
@@ -91,7 +108,7 @@ def data_markdown(rows: list[dict[str, Any]], settings: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.benchmarks.speed", description=__doc__.splitlines()[0])
-    parser.add_argument("--only", choices=["all", "world_model", "dyna", "data"], default="all", help="section to run")
+    parser.add_argument("--only", choices=["all", *SECTIONS], default="all", help="section to run")
     parser.add_argument("--systems", default="all", help="data section: 'all' or a comma-separated list")
     parser.add_argument("--batched-trajectories", type=int, default=256)
     parser.add_argument("--loop-trajectories", type=int, default=8)
@@ -106,6 +123,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--compile", action="store_true", help="also time the hand-written gradient under torch.compile"
     )
+    parser.add_argument("--ens-members", default="achgn,dnn_residual", help="ensemble section: member models")
+    parser.add_argument("--ens-system", default="pendulum", help="ensemble section: the system's sizes")
+    parser.add_argument("--ens-size", type=int, default=7, help="ensemble section: members")
+    parser.add_argument("--ens-batch", type=int, default=64, help="ensemble section: windows per member")
+    parser.add_argument("--ens-unroll", type=int, default=16, help="ensemble section: steps per window")
+    parser.add_argument("--ens-iterations", type=int, default=10, help="ensemble section: steps per timed round")
+    parser.add_argument("--ens-device", default="cpu", help="ensemble section: torch device")
+    parser.add_argument(
+        "--ens-accuracy-steps", type=int, default=1500, help="ensemble accuracy: gradient steps per fit (0: skip it)"
+    )
+    parser.add_argument("--ens-elites", type=int, default=5, help="ensemble accuracy: elites that predict")
+    parser.add_argument("--ens-trajectories", type=int, default=100, help="ensemble accuracy: training trajectories")
+    parser.add_argument("--ens-val-trajectories", type=int, default=25, help="ensemble accuracy: validation ones")
+    parser.add_argument("--ens-test-trajectories", type=int, default=50, help="ensemble accuracy: test ones")
+    parser.add_argument("--ens-length", type=int, default=200, help="ensemble accuracy: steps per trajectory")
     parser.add_argument("--dyna-system", default="pendulum", help="dyna section: the system")
     parser.add_argument("--dyna-world-model", default="achgn", help="dyna section: ACHGNDyna's world model")
     parser.add_argument("--dyna-steps", type=int, default=500, help="dyna section: environment steps per round")
@@ -123,6 +155,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             args.wm_system, args.wm_width, args.wm_batch, args.wm_unroll, args.wm_iterations, args.repeats, args.compile
         )
         sections.append(world_model_markdown(report["world_model"]))
+    if args.only in ("all", "ensemble"):
+        report["ensemble"] = bench_ensemble(
+            tuple(args.ens_members.split(",")), args.ens_system, args.ens_size, args.ens_batch, args.ens_unroll,
+            args.ens_iterations, args.repeats, args.ens_device,
+        )  # fmt: skip
+        sections.append(ensemble_markdown(report["ensemble"]))
+        if args.ens_accuracy_steps > 0:
+            report["ensemble"]["accuracy"] = bench_ensemble_accuracy(
+                tuple(args.ens_members.split(",")), args.ens_system, args.ens_size, args.ens_elites,
+                args.ens_accuracy_steps, args.ens_batch, args.ens_trajectories, args.ens_val_trajectories,
+                args.ens_test_trajectories, args.ens_length, args.ens_unroll, device=args.ens_device,
+            )  # fmt: skip
+            sections.append(ensemble_accuracy_markdown(report["ensemble"]["accuracy"]))
     if args.only in ("all", "dyna"):
         report["dyna"] = bench_dyna(args.dyna_system, args.dyna_world_model, args.dyna_steps, args.repeats)
         sections.append(dyna_markdown(report["dyna"]))

@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
 from sb3_achgn.benchmarks.plots import error_per_step_plot, supervised_bar_chart
+from sb3_achgn.benchmarks.supervised_energy import hamiltonian_models, write_energy_report
 from sb3_achgn.benchmarks.supervised_results import (
     LABELS,
     PAPER_TABLE2,
@@ -45,7 +46,8 @@ from sb3_achgn.benchmarks.supervised_results import (
     overall,
     read_results,
 )
-from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
+from sb3_achgn.data import TEST_WINDOW_STEPS, TrajectoryDataset, Windows, generate_trajectories, sample_initial_states
+from sb3_achgn.data.generate import INITIAL_STATE_DISTRIBUTIONS
 from sb3_achgn.data.preview import default_output, parse_systems
 from sb3_achgn.envs.systems import find_system
 from sb3_achgn.world_models import (
@@ -79,6 +81,9 @@ class CpuPreset:
     """Held-out test trajectories per system (generated with seed + 1000)."""
     test_length: int = 1000
     """Steps per test trajectory; they are cut into non-overlapping 32-step windows."""
+    initial_states: str = "paper"
+    """Where trajectories start: 'paper' (each env's reset, hanging at rest) or 'whole_range' (angles uniform on the
+    circle, velocities over each system's typical range: data that swing, as an agent's do)."""
     test_windows: int = 2000
     """32-step test windows per system, a random subset of those cut from the test trajectories."""
     val_fraction: float = 0.1
@@ -190,12 +195,31 @@ def read_world_model_kwargs(path: Path) -> dict[tuple[str, str], dict[str, Any]]
     return found
 
 
+def _trajectories(system: str, n: int, length: int, seed: int, initial_states: str) -> TrajectoryDataset:
+    if initial_states not in INITIAL_STATE_DISTRIBUTIONS:
+        valid = ", ".join(INITIAL_STATE_DISTRIBUTIONS)
+        raise ValueError(f"initial_states must be one of {valid}, got {initial_states!r}")
+    if initial_states == "paper":
+        return generate_trajectories(system, n, length, seed)
+    return generate_trajectories(system, n, length, seed, initial_states=sample_initial_states(system, n, seed))
+
+
+def diagnostic_states(system: str, preset: CpuPreset, n: int = 4000) -> np.ndarray:
+    """``(n, obs_dim)`` observations of held-out trajectories of the test distribution, for the force diagnostic."""
+    trajectories = max(1, min(preset.test_trajectories, -(-n // preset.test_length)))
+    seed = preset.seed + TEST_SEED_OFFSET
+    data = _trajectories(system, trajectories, preset.test_length, seed, preset.initial_states)
+    observations = data.observations.reshape(-1, data.observations.shape[-1])
+    chosen = np.random.default_rng(preset.seed).choice(len(observations), min(n, len(observations)), replace=False)
+    return observations[np.sort(chosen)]
+
+
 def make_data(system: str, preset: CpuPreset) -> SystemData:
     """Generate one system's training, validation and test windows (once, for every model)."""
-    dataset = generate_trajectories(system, preset.train_trajectories, preset.length, preset.seed)
+    dataset = _trajectories(system, preset.train_trajectories, preset.length, preset.seed, preset.initial_states)
     train, val = dataset.split(preset.val_fraction, preset.seed)
-    held_out = generate_trajectories(
-        system, preset.test_trajectories, preset.test_length, preset.seed + TEST_SEED_OFFSET
+    held_out = _trajectories(
+        system, preset.test_trajectories, preset.test_length, preset.seed + TEST_SEED_OFFSET, preset.initial_states
     )
     return SystemData(
         train.windows(preset.window_steps, preset.window_stride),
@@ -293,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         defaults = ", ".join(f"{name} {getattr(preset(), spec.name)}" for name, preset in PRESETS.items())
         parser.add_argument(
             "--" + spec.name.replace("_", "-"),
-            type={"int": int, "float": float, "float | None": float}[str(spec.type)],
+            type={"int": int, "float": float, "float | None": float, "str": str}[str(spec.type)],
             default=None,
             help=f"{docs[spec.name]} [{defaults}]",
         )
@@ -384,6 +408,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "registry's presets; the best model by validation MAE is tested."
     )
     markdown = markdown_report(rows, summary, systems, models, head)
+    if hamiltonian_models(models):
+        bar = tqdm(systems, desc="energy diagnostics", disable=not progress)
+        markdown += "\n" + write_energy_report(
+            output, {system: diagnostic_states(system, preset) for system in bar}, models
+        )
     labels = {model: LABELS.get(model, model) for model in models}
     supervised_bar_chart(rows, summary, systems, models, labels, output / "supervised_mae.png")
     error_per_step_plot(per_step, systems, models, labels, output / "error_per_step.png")

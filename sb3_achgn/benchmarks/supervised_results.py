@@ -39,6 +39,8 @@ LABELS = {
     "lnn": "LNN",
     "achgn": "AC-HGN",
     "achgn_star": "AC-HGN*",
+    "achgn_paper": "AC-HGN (paper form)",
+    "achgn_star_paper": "AC-HGN* (paper form)",
 }
 LABELS.update({name: "AC-HGN-" + name.split("_")[1].upper() for name in REGULARIZED_MODELS})
 

@@ -1,4 +1,6 @@
-"""World-model training throughput: the hand-written Hamiltonian gradient against the autograd reference."""
+"""World-model training speed: the hand-written Hamiltonian gradient against the autograd reference, and an ensemble
+of E members (one vectorised model) against one member per gradient step; with what the ensemble buys: the held-out
+MAE of its elites against one model trained alike."""
 
 from __future__ import annotations
 
@@ -7,9 +9,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch as th
 
-from sb3_achgn.world_models import make_world_model
+from sb3_achgn.data import Windows, generate_trajectories, sample_initial_states
+from sb3_achgn.world_models import WorldModelEnsemble, WorldModelTrainer, evaluate, make_world_model, predict
 
 TrainStep = Callable[[], th.Tensor]
 
@@ -117,3 +121,235 @@ def world_model_markdown(result: dict[str, Any]) -> str:
         difference = f"{differences[label]:.1e}" if label in differences else "reference"
         lines.append(f"| {label} | {rate:,.0f} | {result['ratio_vs_autograd'][label]:.2f}x | {difference} |")
     return "\n".join(lines) + "\n"
+
+
+def _timed_steps(trainer: WorldModelTrainer, observations: th.Tensor, actions: th.Tensor, iterations: int) -> float:
+    """Seconds per ``train_step`` (loss, backward, clipping, AdamW step, the periodic snapshot)."""
+    synchronize = th.cuda.synchronize if observations.is_cuda else (lambda: None)
+    synchronize()
+    start = time.perf_counter()
+    for _ in range(iterations):
+        if trainer.train_step(observations, actions) is None:
+            raise RuntimeError("a timed step was not finite")
+    synchronize()
+    return (time.perf_counter() - start) / iterations
+
+
+def bench_ensemble(
+    members: tuple[str, ...] = ("achgn", "dnn_residual"),
+    system: str = "pendulum",
+    ensemble_size: int = 7,
+    batch: int = 64,
+    steps: int = 16,
+    iterations: int = 10,
+    repeats: int = 5,
+    device: str = "cpu",
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Median seconds per gradient step, in alternating rounds, of: an ensemble (each member its own batch of
+    ``batch`` windows), one member (one batch), ``ensemble_size`` separate members stepped one after another, and
+    one member on ``ensemble_size * batch`` windows (the same arithmetic as the ensemble in dense matrices: the
+    floor that a vectorised ensemble approaches where one member already keeps the hardware busy)."""
+    rows = []
+    for name in members:
+        th.manual_seed(seed)
+        ensemble = WorldModelEnsemble(name, ensemble_size, min(5, ensemble_size), system=system, seed=seed)
+        singles = [make_world_model(name, system=system) for _ in range(ensemble_size + 1)]
+        generator = th.Generator().manual_seed(seed)
+        # (E, B, T + 1, obs_dim) and (E, B, T, act_dim): member e's batch is row e
+        observations = th.randn(ensemble_size, batch, steps + 1, ensemble.obs_dim, generator=generator).to(device)
+        actions = (th.rand(ensemble_size, batch, steps, ensemble.act_dim, generator=generator) * 2 - 1).to(device)
+        trainers = [WorldModelTrainer(model, progress_bar=False, device=device) for model in singles]
+        ensemble_trainer = WorldModelTrainer(ensemble, progress_bar=False, device=device)
+        # label -> (trainer, observations, actions) of one timed variant
+        variants = {
+            "one_member": [(trainers[0], observations[0], actions[0])],
+            "ensemble": [(ensemble_trainer, observations, actions)],
+            "separate_members": [(trainers[i], observations[i], actions[i]) for i in range(ensemble_size)],
+            "one_member_all_windows": [(trainers[-1], observations.flatten(0, 1), actions.flatten(0, 1))],
+        }
+        for runs in variants.values():  # warm-up
+            for trainer, obs, act in runs:
+                _timed_steps(trainer, obs, act, 1)
+        times: dict[str, list[float]] = {label: [] for label in variants}
+        for _ in range(repeats):
+            for label, runs in variants.items():
+                times[label].append(sum(_timed_steps(trainer, obs, act, iterations) for trainer, obs, act in runs))
+        medians = {label: statistics.median(values) for label, values in times.items()}
+        rows.append(
+            {
+                "member": name,
+                "seconds_per_step": medians,
+                "ratio_vs_one_member": {label: value / medians["one_member"] for label, value in medians.items()},
+                "runs": times,
+            }
+        )
+    return {
+        "settings": {
+            "system": system,
+            "ensemble_size": ensemble_size,
+            "batch_per_member": batch,
+            "unroll": steps,
+            "iterations": iterations,
+            "repeats": repeats,
+            "device": device,
+            "torch_threads": th.get_num_threads(),
+            "goal_ratio": 3.0,
+        },
+        "rows": rows,
+    }
+
+
+def ensemble_markdown(result: dict[str, Any]) -> str:
+    settings = result["settings"]
+    size, batch = settings["ensemble_size"], settings["batch_per_member"]
+    lines = [
+        f"### World-model ensemble: {size} members as one vectorised model against one member",
+        "",
+        f"{settings['system']}, the members' default sizes, {batch} windows of {settings['unroll']} steps per member, "
+        f"one `WorldModelTrainer.train_step` (forward, backward, clipping, AdamW) on {settings['device']}; medians "
+        f"of {settings['repeats']} alternating rounds of {settings['iterations']} steps, {settings['torch_threads']} "
+        f"torch threads. Goal: the ensemble within {settings['goal_ratio']:.0f}x of one member's time per step. "
+        f"The last column is one member on all {size * batch} windows, the ensemble's arithmetic in dense matrices.",
+        "",
+        f"| member | one member (ms/step) | ensemble of {size} | ratio | goal met | {size} separate members | ratio | "
+        f"one member, {size * batch} windows | ratio |",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for row in result["rows"]:
+        ms = {label: 1e3 * value for label, value in row["seconds_per_step"].items()}
+        ratio = row["ratio_vs_one_member"]
+        met = "yes" if ratio["ensemble"] <= settings["goal_ratio"] else "no"
+        lines.append(
+            f"| {row['member']} | {ms['one_member']:.1f} | {ms['ensemble']:.1f} | {ratio['ensemble']:.2f}x | {met} | "
+            f"{ms['separate_members']:.1f} | {ratio['separate_members']:.2f}x | {ms['one_member_all_windows']:.1f} | "
+            f"{ratio['one_member_all_windows']:.2f}x |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _whole_range(system: str, n: int, length: int, seed: int) -> Any:
+    return generate_trajectories(system, n, length, seed, initial_states=sample_initial_states(system, n, seed))
+
+
+def _window_errors(model: Any, windows: Windows) -> np.ndarray:
+    """Each window's open-loop MAE ``(W,)`` over steps 1..T, as :func:`evaluate` averages them."""
+    # (W, T + 1, obs_dim) -> (W,)
+    return np.abs(predict(model, windows)[:, 1:] - windows.observations[:, 1:]).mean(axis=(1, 2))
+
+
+def bench_ensemble_accuracy(
+    members: tuple[str, ...] = ("achgn", "dnn_residual"),
+    system: str = "pendulum",
+    ensemble_size: int = 7,
+    n_elites: int = 5,
+    gradient_steps: int = 1500,
+    batch: int = 64,
+    n_trajectories: int = 100,
+    n_val_trajectories: int = 25,
+    n_test_trajectories: int = 50,
+    length: int = 200,
+    steps: int = 16,
+    stride: int = 4,
+    device: str = "cpu",
+    seed: int = 0,
+    **member_kwargs: Any,
+) -> dict[str, Any]:
+    """Held-out open-loop MAE (32-step test windows) of one model and of an ensemble of ``ensemble_size`` of it
+    predicting with its ``n_elites`` elites' mean, each fitted by ``WorldModelTrainer.fit`` on the same windows
+    (``steps``-step windows every ``stride`` steps of ``n_trajectories`` whole-range trajectories) with the same
+    ``gradient_steps``, ``batch`` windows per member and seed; both keep their best state by validation MAE
+    (trajectories from seed + 1), and the ensemble chooses its elites there. Test trajectories come from seed + 2.
+    """
+    train = _whole_range(system, n_trajectories, length, seed).windows(steps, stride)
+    val = _whole_range(system, n_val_trajectories, length, seed + 1).test_windows()
+    test = _whole_range(system, n_test_trajectories, length, seed + 2).test_windows()
+    settings = {"gradient_steps": gradient_steps, "batch_size": batch, "seed": seed, "device": device}
+    rows = []
+    for name in members:
+        th.manual_seed(seed)
+        single = make_world_model(name, system=system, **member_kwargs)
+        ensemble = WorldModelEnsemble(name, ensemble_size, n_elites, system=system, seed=seed, **member_kwargs)
+        fits = {
+            label: WorldModelTrainer(model, progress_bar=False, **settings).fit(train, val)
+            for label, model in (("single", single), ("ensemble", ensemble))
+        }
+        results = {"single": evaluate(single, test), "ensemble": evaluate(ensemble, test)}
+        # paired over the same test windows: the ensemble's MAE minus the single model's, with its 95% CI
+        difference = _window_errors(ensemble, test) - _window_errors(single, test)
+        member_mae = ensemble.member_errors(test)
+        rows.append(
+            {
+                "member": name,
+                "test_mae": {label: result.mae for label, result in results.items()},
+                "test_ci95": {label: result.ci95 for label, result in results.items()},
+                "difference": float(difference.mean()),
+                "difference_ci95": float(1.96 * difference.std(ddof=1) / np.sqrt(len(difference))),
+                "member_test_mae": member_mae.tolist(),
+                "elites": ensemble.elite_indices.tolist(),
+                "best_step": {label: fit.best_step for label, fit in fits.items()},
+                "best_val_mae": {label: fit.best_val_mae for label, fit in fits.items()},
+                "nonfinite_steps": {label: fit.nonfinite_steps for label, fit in fits.items()},
+                "wall_clock_s": {label: fit.wall_clock_s for label, fit in fits.items()},
+            }
+        )
+    return {
+        "settings": {
+            "system": system,
+            "initial_states": "whole_range",
+            "ensemble_size": ensemble_size,
+            "n_elites": n_elites,
+            "gradient_steps": gradient_steps,
+            "batch_per_member": batch,
+            "trajectories": {"train": n_trajectories, "val": n_val_trajectories, "test": n_test_trajectories},
+            "length": length,
+            "train_windows": {"count": len(train), "steps": steps, "stride": stride},
+            "val_windows": len(val),
+            "test_windows": len(test),
+            "seed": seed,
+            "device": device,
+            "torch_threads": th.get_num_threads(),
+            "member_kwargs": member_kwargs,
+        },
+        "rows": rows,
+    }
+
+
+def ensemble_accuracy_markdown(result: dict[str, Any]) -> str:
+    settings = result["settings"]
+    size, elites, windows = settings["ensemble_size"], settings["n_elites"], settings["train_windows"]
+    trajectories = settings["trajectories"]
+    lines = [
+        f"### World-model ensemble: held-out accuracy of {elites} elites of {size} against one model",
+        "",
+        f"Goal: the elites' held-out MAE no worse than a single model's. {settings['system']}, whole-range initial "
+        f"states; {trajectories['train']} training trajectories of {settings['length']} steps "
+        f"({windows['count']} windows of {windows['steps']} steps, stride {windows['stride']}), validation on "
+        f"{settings['val_windows']} windows of {trajectories['val']} other trajectories, test on "
+        f"{settings['test_windows']} windows of {trajectories['test']} more. Each fitted by `WorldModelTrainer.fit` "
+        f"with {settings['gradient_steps']} gradient steps of {settings['batch_per_member']} windows (per member: each "
+        f"on its own bootstrap), seed {settings['seed']}, the best state by validation MAE kept; the ensemble predicts "
+        f"with the mean of the {elites} members with the lowest validation MAE. Test MAE: open loop over 32-step "
+        "windows, raw units, with 95% CIs over windows; the difference is paired over the same windows.",
+        "",
+        f"| member | single model | elites' mean | difference (ensemble - single) | goal met | {size} members, each "
+        "(min..max) | fit time single / ensemble (s) |",
+        "|---|---:|---:|---:|---|---:|---:|",
+    ]
+    for row in result["rows"]:
+        mae, ci, seconds = row["test_mae"], row["test_ci95"], row["wall_clock_s"]
+        met = "yes" if mae["ensemble"] <= mae["single"] else "no"
+        lines.append(
+            f"| {row['member']} | {mae['single']:.4f} ± {ci['single']:.4f} | {mae['ensemble']:.4f} ± "
+            f"{ci['ensemble']:.4f} | {row['difference']:+.4f} ± {row['difference_ci95']:.4f} | {met} | "
+            f"{min(row['member_test_mae']):.4f}..{max(row['member_test_mae']):.4f} | {seconds['single']:.1f} / "
+            f"{seconds['ensemble']:.1f} |"
+        )
+    verdicts = []
+    for row in result["rows"]:
+        mae, difference, ci = row["test_mae"], row["difference"], row["difference_ci95"]
+        change = f"{abs(difference) / mae['single']:.0%} {'lower' if difference <= 0 else 'higher'}"
+        certain = "the paired CI excludes 0" if abs(difference) > ci else "within the paired CI of 0"
+        held = "held" if mae["ensemble"] <= mae["single"] else "not held"
+        verdicts.append(f"{row['member']}: {held} ({change}, {certain})")
+    return "\n".join([*lines, "", f"Did the goal hold? {'; '.join(verdicts)}."]) + "\n"

@@ -283,12 +283,13 @@ class ACHGNDyna(SAC):
         obs = real.observations.float()
         mean, std = self.world_model.obs_mean, self.world_model.obs_std
         latent = self.world_model.encode(obs[:, None])
+        offset = self.world_model.decoding_offset(obs, latent)  # delta decoding predicts changes since the branch
         alive = th.ones(len(obs), dtype=th.bool, device=obs.device)
         stored = dropped = 0
         for _ in range(horizon):
             action, _ = self.actor.action_log_prob(obs)
             latent = self.world_model.step(latent, action)
-            next_obs = self.world_model.decode(latent)
+            next_obs = self.world_model.decode(latent) + offset
             ok = th.isfinite(next_obs).all(-1) & ((next_obs - mean).abs() <= self.clip_sigma * std).all(-1)
             dropped += int((alive & ~ok).sum())
             alive = alive & ok

@@ -155,6 +155,11 @@ class PhysicsSpec:
         return xp.stack(columns, -1)
 
     @property
+    def typical_velocity(self) -> tuple[float, ...]:
+        """Per coordinate, a typical speed (m/s or rad/s) of the system: see :data:`TYPICAL_VELOCITY`."""
+        return TYPICAL_VELOCITY[self.name]
+
+    @property
     def n_positions(self) -> int:
         """Number of observation entries before the velocities."""
         return self.obs_dim - self.n
@@ -201,6 +206,42 @@ SYSTEMS: dict[str, PhysicsSpec] = {
     )
 }  # fmt: skip
 """The seven systems by short name, in the paper's order."""
+
+
+# Per coordinate i, the larger of two speeds, rounded up to 0.1, with M_ii the diagonal of the mass matrix at the
+# straight pose (relative angles 0, as hanging and upright):
+# - gravity: sqrt(2 dV / M_ii), where coordinate i's kinetic energy alone is dV = V(upright) - V(hanging), the energy
+#   a swing-up must add. For the pendulum that is sqrt(4 g) = 6.26 rad/s, the speed of a fall from upright.
+# - actuation: sqrt(2 a d), the speed full force gives coordinate i alone from rest, a = action scale / M_ii, over
+#   d = a half turn (pi rad) for a hinge or 1 m for the cart (half the reward's centred range). It sets the carts'
+#   speeds, the reacher's (no gravity, dV = 0) and the acrobot's q2.
+# Why not the speeds the chains reach: released from upright at rest (E = the upright energy), the 99th percentile of
+# |q_dot| is about (12, 28, 38) rad/s for the acro3bot's (q1, q2, q3), but the tip's fast relative speed comes with the
+# middle link turning the other way. Drawn independently in such a box, half the states have E > 28 J against the
+# upright energy's 4.41, and RK4 at the env dt drifts by over 1 J in 200 unforced steps. With the ranges below the
+# acro3bot's median energy is 4.8 J and its median drift 0.01 J (500 states).
+#   system     dV (J)  M_ii                      gravity              actuation          -> range
+#   pendulum   19.6    1                         6.26                 3.54               -> 6.3
+#   reacher    0       0.267, 0.0333             0, 0                 1.53, 4.34         -> 1.6, 4.4
+#   cartpole   0.98    1.1, 0.0333               1.34, 7.67           4.26, -            -> 4.3, 7.7
+#   cart2pole  3.92    1.2, 0.267, 0.0333        2.56, 5.42, 15.3     4.08, -, -         -> 4.1, 5.5, 15.4
+#   acrobot    3.92    0.267, 0.0333             5.42, 15.3           -, 18.2            -> 5.5, 18.2
+#   cart3pole  8.82    1.3, 0.9, 0.267, 0.0333   3.68, 4.43, 8.13, 23.0   3.92, -, -, 13.7   -> 4.0, 4.5, 8.2, 23.1
+#   acro3bot   8.82    0.9, 0.267, 0.0333        4.43, 8.13, 23.0     1.87, -, 19.4      -> 4.5, 8.2, 23.1
+TYPICAL_VELOCITY: dict[str, tuple[float, ...]] = {
+    "pendulum": (6.3,),
+    "reacher": (1.6, 4.4),
+    "cartpole": (4.3, 7.7),
+    "cart2pole": (4.1, 5.5, 15.4),
+    "acrobot": (5.5, 18.2),
+    "cart3pole": (4.0, 4.5, 8.2, 23.1),
+    "acro3bot": (4.5, 8.2, 23.1),
+}
+"""Per system and coordinate (``qvel`` order), a typical speed in m/s (cart) or rad/s: the larger of the speed that
+carries a swing-up's energy and the speed full actuation gives over a half turn (or 1 m); the source shows the numbers.
+
+The velocity range of the whole-range initial states (:func:`sb3_achgn.data.sample_initial_states`).
+"""
 
 
 class UnknownEnvironmentError(ValueError):

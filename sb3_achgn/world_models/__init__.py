@@ -1,11 +1,14 @@
 """World models behind one contract (:class:`WorldModel`): AC-HGN, AC-HGN*, HGN, INP-HGN, DNN, LNN.
 
 ``make_world_model(name, system=...)`` builds one by name; :class:`WorldModelTrainer` trains any of them on
-windows; :func:`evaluate` is the paper's open-loop MAE; :func:`save_world_model` / :func:`load_world_model`.
+windows (``fit`` once, ``refit`` as a replay buffer grows); :class:`WorldModelEnsemble` runs E members of any of them
+as one vectorised model (MBPO's bootstrapped ensemble with elites); :func:`evaluate` is the paper's open-loop MAE;
+:func:`save_world_model` / :func:`load_world_model`.
 """
 
 from sb3_achgn.world_models import dnn, hgn, lnn  # noqa: F401  (register the models)
 from sb3_achgn.world_models.base import WorldModel
+from sb3_achgn.world_models.ensemble import WorldModelEnsemble
 from sb3_achgn.world_models.evaluation import EvalResult, evaluate, predict
 from sb3_achgn.world_models.geco import GECO
 from sb3_achgn.world_models.hamiltonian import ACTIVATIONS, HamiltonianMLP, autograd_input_gradient
@@ -19,7 +22,13 @@ from sb3_achgn.world_models.registry import (
     make_world_model,
 )
 from sb3_achgn.world_models.spaces import UnsupportedSpaceError, check_spaces
-from sb3_achgn.world_models.training import TrainerConfig, TrainingDivergedError, TrainResult, WorldModelTrainer
+from sb3_achgn.world_models.training import (
+    RefitResult,
+    TrainerConfig,
+    TrainingDivergedError,
+    TrainResult,
+    WorldModelTrainer,
+)
 
 PAPER_MODELS = ("dnn", "hgn", "inp_hgn", "lnn", "achgn", "achgn_star")
 """The six models of the paper's Table 2, in its column order."""
@@ -37,12 +46,14 @@ __all__ = [
     "EvalResult",
     "HamiltonianGenerativeNetwork",
     "HamiltonianMLP",
+    "RefitResult",
     "TrainResult",
     "TrainerConfig",
     "TrainingDivergedError",
     "UnknownWorldModelError",
     "UnsupportedSpaceError",
     "WorldModel",
+    "WorldModelEnsemble",
     "WorldModelTrainer",
     "WorldModelUnavailableError",
     "autograd_input_gradient",

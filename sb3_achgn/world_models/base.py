@@ -8,10 +8,22 @@ Shapes (B = batch, T = steps, k = encoder frames, d = latent size of the model):
   (k = ``n_encoder_frames``, 1 by default). Raw observation units in, model units out.
 - ``step(latent (B, d), action (B, act_dim)) -> latent (B, d)``: one env step of the latent dynamics.
 - ``decode(latent (B, d)) -> observation (B, obs_dim)``: back to raw observation units.
+- ``decoding_offset(observation (B, obs_dim), latent (B, d)) -> (B, obs_dim)``: what prediction adds to every
+  decoded state of a rollout branched from ``observation``. Zero for ``decoding="absolute"``; for ``"delta"``
+  ``observation - decode(latent)``, so that x_hat_t = x_0 + d(s_t) - d(s_0): the model predicts the *change* since
+  the branch, and the autoencoder's round-trip error at x_0 cancels.
 - ``rollout(observations (B, k, obs_dim) or (B, obs_dim), actions (B, T, act_dim)) -> (B, T + 1, obs_dim)``: open loop
-  from the first observation(s) and the actions alone; entry 0 is the decoded initial state.
-- ``loss(observations (B, T + 1, obs_dim), actions (B, T, act_dim)) -> (scalar, {name: float})``: the training
-  objective on a window, and named metrics for logs (``world_model/<name>``).
+  from the first observation(s) and the actions alone, decoded with the offset above; entry 0 is the decoded
+  initial state (the observation itself under delta decoding).
+- ``loss_tensors(observations (B, T + 1, obs_dim), actions (B, T, act_dim)) -> (scalar, {name: scalar tensor})``:
+  the training objective on a window and named metrics, as tensors. It must be a pure function of the model's
+  parameters and buffers (no ``.item()``, no Python branch on a tensor's value), so that an ensemble can
+  ``torch.func.vmap`` it over stacked members; checks of the input belong in ``loss``.
+- ``loss(observations, actions) -> (scalar, {name: float})``: the input checked, then ``loss_tensors``, its metrics
+  as floats for logs (``world_model/<name>``).
+
+Hamiltonian models also have ``hamiltonian(latent (B, d)) -> (B,)``: the learned H at zero action, the very
+function whose gradient moves the latent state in ``step``.
 
 Every model takes ``(obs_dim, act_dim, dt)`` and keyword hyperparameters; ``config`` returns what rebuilds it.
 """
@@ -38,6 +50,9 @@ class WorldModel(nn.Module, ABC):
     """
 
     name: ClassVar[str] = ""
+    decoding: str = "absolute"
+    """``"absolute"`` or ``"delta"`` (see the module docstring); models whose latent state is the observation itself
+    (DNN, LNN) decode exactly, where both are the same."""
     needs_physics_spec: ClassVar[bool] = False
     default_learning_rate: ClassVar[float] = 1e-3
     """What the trainer uses unless it is given a learning rate."""
@@ -101,16 +116,30 @@ class WorldModel(nn.Module, ABC):
         """``(B, d) -> (B, obs_dim)`` in raw observation units."""
 
     @abstractmethod
+    def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """Training objective on windows ``(B, T + 1, obs_dim)``, ``(B, T, act_dim)``, metrics as tensors."""
+
     def loss(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
-        """Training objective on windows ``(B, T + 1, obs_dim)``, ``(B, T, act_dim)``."""
+        """The training objective on checked windows, and its metrics as floats."""
+        self._check_window(observations, actions)
+        loss, metrics = self.loss_tensors(observations, actions)
+        return loss, {key: float(value) for key, value in metrics.items()}
+
+    def decoding_offset(self, observation: th.Tensor, latent: th.Tensor) -> th.Tensor:
+        """``(B, obs_dim)`` added to every decoded state of a rollout that starts at ``observation`` (B, obs_dim)."""
+        if self.decoding == "delta":
+            return observation - self.decode(latent)
+        return th.zeros_like(observation)
 
     def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """Open-loop prediction ``(B, T + 1, obs_dim)`` from the first observation(s) and actions (B, T, act_dim)."""
-        latent = self.encode(self._frames(observations))
-        predictions = [self.decode(latent)]
+        frames = self._frames(observations)
+        latent = self.encode(frames)
+        offset = self.decoding_offset(frames[:, -1].to(latent.dtype), latent)
+        predictions = [self.decode(latent) + offset]
         for t in range(actions.shape[1]):
             latent = self.step(latent, actions[:, t])
-            predictions.append(self.decode(latent))
+            predictions.append(self.decode(latent) + offset)
         # T + 1 tensors (B, obs_dim) -> (B, T + 1, obs_dim)
         return th.stack(predictions, 1)
 

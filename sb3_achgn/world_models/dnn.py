@@ -57,11 +57,10 @@ class MLPDynamics(WorldModel):
     def decode(self, latent: th.Tensor) -> th.Tensor:
         return self.denormalize_obs(latent)
 
-    def loss(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
-        self._check_window(observations, actions)
+    def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         predicted = self.normalize_obs(self.rollout(observations[:, 0], actions))
         loss = (predicted - self.normalize_obs(observations)).abs().mean()
-        return loss, {"loss": loss.item(), "mae_normalized": loss.item()}
+        return loss, {"loss": loss.detach(), "mae_normalized": loss.detach()}
 
 
 register_world_model("dnn", MLPDynamics)

@@ -43,12 +43,16 @@ class GECO(nn.Module):
         self.register_buffer("moving_averages", th.zeros(len(names)))
         self.register_buffer("initialized", th.zeros((), dtype=th.bool))
 
-    def forward(self, objective: th.Tensor, constraints: dict[str, th.Tensor]) -> tuple[th.Tensor, dict[str, float]]:
+    def forward(
+        self, objective: th.Tensor, constraints: dict[str, th.Tensor]
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """``(objective + sum_i lambda_i C_hat_i) / (1 + sum_i lambda_i)`` for scalar constraints ``{name: C_i}``.
 
         Dividing by ``1 + sum_i lambda_i`` keeps GECO's gradient direction and bounds its scale while the
         multipliers grow by orders of magnitude (a deviation from the paper, for Adam and gradient clipping).
         The loss uses the multipliers before this step's update; in training mode the state is then updated.
+        Written without Python branches on tensor values, so that ``torch.func.vmap`` runs it over an ensemble's
+        stacked GECO states; the metrics are detached tensors.
         """
         if set(constraints) != set(self.names):
             raise KeyError(f"GECO expects constraints {self.names}, got {tuple(constraints)}")
@@ -56,19 +60,22 @@ class GECO(nn.Module):
         current = values.detach()
         if self.training:
             with th.no_grad():
-                if not bool(self.initialized):
-                    self.moving_averages.copy_(current)
-                    self.initialized.fill_(True)
-                else:
-                    self.moving_averages.mul_(self.alpha).add_((1.0 - self.alpha) * current)
+                # The first batch starts the average; later ones move it.
+                moved = self.alpha * self.moving_averages + (1.0 - self.alpha) * current
+                self.moving_averages.copy_(th.where(self.initialized, moved, current))
+                self.initialized.copy_(th.ones_like(self.initialized))
         averaged = values + (self.moving_averages - current)  # value of the average, gradient of the batch
         multipliers = self.multipliers.clone()  # the update below is in place; autograd keeps these
         loss = (objective + (multipliers * averaged).sum()) / (1.0 + multipliers.sum())
         metrics = {}
         for i, name in enumerate(self.names):
-            metrics[f"constraint_{name}"] = float(current[i])
-            metrics[f"lambda_{name}"] = float(self.multipliers[i])
+            metrics[f"constraint_{name}"] = current[i]
+            metrics[f"lambda_{name}"] = multipliers[i].detach()
         if self.training:
             with th.no_grad():
-                self.multipliers.mul_(th.exp(self.nu * self.moving_averages)).clamp_(self.lambda_min, self.lambda_max)
+                # Out of place, then copied: vmap has a batching rule for clamp but not for the in-place clamp_.
+                updated = (self.multipliers * th.exp(self.nu * self.moving_averages)).clamp(
+                    self.lambda_min, self.lambda_max
+                )
+                self.multipliers.copy_(updated)
         return loss, metrics

@@ -3,10 +3,12 @@
 One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names its configurations:
 
 ==============  ==================================================================================
-``achgn``       action embedding A_zeta(x_t, a_t) added to the momenta (the paper's model)
+``achgn``       an action force on the momenta (the paper's model; see ``action_embedding``)
 ``achgn_star``  the same with a learned time step dt = softplus(free parameter) > 0
 ``hgn``         no action input at all (cannot account for external forces)
 ``inp_hgn``     no A_zeta; the Hamiltonian sees the action, H(q, p, a)
+``achgn_paper`` / ``achgn_star_paper``: AC-HGN and AC-HGN* in the paper's own form, A_zeta(x_t, a_t) as in eq. 3
+                and absolute decoding (the Table 2 fidelity rows)
 ``achgn_poiss`` / ``achgn_act`` / ``achgn_contr`` / ``achgn_all``: AC-HGN with the Poisson, action-norm,
                 contrastive, or all three constraints switched on
 ==============  ==================================================================================
@@ -30,6 +32,9 @@ from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import mlp
 from sb3_achgn.world_models.registry import register_world_model
 
+ACTION_EMBEDDINGS = ("zero_force", "paper", "affine")
+"""The forms of AC-HGN's action force (see :class:`HamiltonianGenerativeNetwork`)."""
+
 
 def _inverse_softplus(value: float) -> float:
     return value + math.log(-math.expm1(-value))
@@ -40,9 +45,22 @@ class HamiltonianGenerativeNetwork(WorldModel):
 
     Encoder q_phi(z | x) (a variational MLP on the first k observations), transformer f_psi(z) -> s = (q, p) in
     R^{2n}, Hamiltonian H_gamma(q, p), action embedding A_zeta(x_t, a_t) in R^n, decoder d_theta(s) -> x.
-    Latent step (eq. 3, explicit Euler by default):  q' = q + dt dH/dp,  p' = p - dt dH/dq + A_zeta(x_t, a_t),
-    with x_t the model's own decoded observation and no dt on A_zeta, as in the paper. dH/dq and dH/dp come from
-    :meth:`HamiltonianMLP.value_and_gradient` (a hand-written backward pass), so training builds no second graph.
+    Latent step (eq. 3, explicit Euler by default):  q' = q + dt dH/dp,  p' = p - dt dH/dq + F(x_t, a_t),
+    with x_t the model's own decoded observation and no dt on the force F, as in the paper. dH/dq and dH/dp come
+    from :meth:`HamiltonianMLP.gradient` (a hand-written backward pass), so training builds no second graph.
+
+    The action force F (``action_embedding``):
+
+    - ``"paper"``: F = A_zeta(x_t, a_t), eq. 3 as written. Nothing stops A_zeta from learning the conservative
+      forces too: on the pendulum it learns gravity (||A_zeta(x, 0)|| ~ 1 per step against dt ||dH/dq|| ~ 0.005),
+      and H is then no energy (rank correlation with the true energy -0.25 on unforced swings).
+    - ``"zero_force"`` (default): F = A_zeta(x_t, a_t) - A_zeta(x_t, 0), which vanishes at zero action, so every
+      force that acts without the agent must come from H.
+    - ``"affine"``: F = G_zeta(x_t) a_t with G_zeta(x) an (n, act_dim) matrix, the control-affine form of the
+      paper's eq. 2 (the action unnormalised but divided by its spread, so that a = 0 gives F = 0 exactly).
+
+    Decoding (``decoding``): ``"delta"`` (default) predicts x_hat_t = x_0 + d(s_t) - d(s_0) from a branch at x_0,
+    ``"absolute"`` (the paper's) x_hat_t = d(s_t). Training is the same for both; see :class:`WorldModel`.
 
     Objective (eq. 4-5) with :class:`GECO`: KL[q_phi(z) || N(0, I)] + sum_i lambda_i C_hat_i, divided by
     1 + sum_i lambda_i (a deviation: GECO's gradient direction at a bounded scale). Constraints, each a batch
@@ -64,8 +82,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
     :param hamiltonian_sizes: widths of the Hamiltonian MLP.
     :param activation: activation of the encoder, transformer, decoder and action embedding.
     :param hamiltonian_activation: a smooth activation of the Hamiltonian (see ``hamiltonian.ACTIVATIONS``).
-    :param action_mode: ``"embedding"`` (AC-HGN: A_zeta on the momenta), ``"hamiltonian"`` (INP-HGN: H(q, p, a))
+    :param action_mode: ``"embedding"`` (AC-HGN: a force on the momenta), ``"hamiltonian"`` (INP-HGN: H(q, p, a))
         or ``"none"`` (HGN).
+    :param action_embedding: the form of AC-HGN's action force: ``"zero_force"``, ``"paper"`` or ``"affine"``.
+    :param decoding: ``"delta"`` or ``"absolute"`` prediction from a branch (see above).
     :param learn_dt: learn dt as softplus of a free parameter (AC-HGN*), starting from ``dt_init``.
     :param dt_init: initial learned dt; it needs no knowledge of the environment's dt.
     :param time_scale: the latent clock runs ``time_scale`` times faster than the environment's (dt_latent =
@@ -102,6 +122,8 @@ class HamiltonianGenerativeNetwork(WorldModel):
         activation: str = "silu",
         hamiltonian_activation: str = "softplus",
         action_mode: str = "embedding",
+        action_embedding: str = "zero_force",
+        decoding: str = "delta",
         learn_dt: bool = False,
         dt_init: float = 0.05,
         time_scale: float = 1.0,
@@ -121,6 +143,11 @@ class HamiltonianGenerativeNetwork(WorldModel):
         super().__init__(obs_dim, act_dim, dt, physics_spec, n_encoder_frames)
         if action_mode not in ("embedding", "hamiltonian", "none"):
             raise ValueError(f"action_mode must be 'embedding', 'hamiltonian' or 'none', got {action_mode!r}")
+        if action_embedding not in ACTION_EMBEDDINGS:
+            valid = ", ".join(ACTION_EMBEDDINGS)
+            raise ValueError(f"action_embedding must be one of {valid}, got {action_embedding!r}")
+        if decoding not in ("absolute", "delta"):
+            raise ValueError(f"decoding must be 'absolute' or 'delta', got {decoding!r}")
         if hamiltonian_gradient not in ("analytic", "autograd"):
             raise ValueError(f"hamiltonian_gradient must be 'analytic' or 'autograd', got {hamiltonian_gradient!r}")
         if integrator not in INTEGRATORS:
@@ -132,6 +159,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
         self._config: dict[str, Any] = {key: arguments[key] for key in _KEYWORDS}
         self.latent_dim, self.action_mode, self.integrator = latent_dim, action_mode, integrator
         self.time_scale = time_scale
+        self.action_embedding_form, self.decoding = action_embedding, decoding
         self.hamiltonian_gradient = hamiltonian_gradient
         self.thresholds = {"reconstruction": k_reconstruction}
         if poisson:
@@ -145,12 +173,16 @@ class HamiltonianGenerativeNetwork(WorldModel):
         self.transformer = mlp(2 * n, 2 * n, hidden, activation)
         self.decoder = mlp(2 * n, obs_dim, hidden, activation)
         extra = act_dim if action_mode == "hamiltonian" else 0
-        self.hamiltonian = HamiltonianMLP(2 * n + extra, tuple(hamiltonian_sizes), hamiltonian_activation)
-        self.action_embedding = mlp(obs_dim + act_dim, n, hidden, activation) if action_mode == "embedding" else None
-        if self.action_embedding is not None:
+        self.hamiltonian_net = HamiltonianMLP(2 * n + extra, tuple(hamiltonian_sizes), hamiltonian_activation)
+        self.action_net: nn.Sequential | None = None
+        if action_mode == "embedding":
+            # A_zeta(x, a) in R^n, or G_zeta(x) in R^{n x act_dim} for the affine form
+            affine = action_embedding == "affine"
+            in_dim, out_dim = obs_dim + (0 if affine else act_dim), n * (act_dim if affine else 1)
+            self.action_net = mlp(in_dim, out_dim, hidden, activation)
             with th.no_grad():
-                self.action_embedding[-1].weight.mul_(action_init_scale)
-                self.action_embedding[-1].bias.mul_(action_init_scale)
+                self.action_net[-1].weight.mul_(action_init_scale)
+                self.action_net[-1].bias.mul_(action_init_scale)
         if learn_dt:
             self.raw_dt = nn.Parameter(th.tensor(_inverse_softplus(dt_init)))
         else:
@@ -169,6 +201,30 @@ class HamiltonianGenerativeNetwork(WorldModel):
         mean, log_var = stats.chunk(2, -1)
         return mean, log_var.clamp(-10.0, 5.0)
 
+    def force(self, x_normalized: th.Tensor, action: th.Tensor) -> th.Tensor | None:
+        """The action's force on the momenta ``(B, n)`` at the normalized observation x_t ``(B, obs_dim)`` and the
+        raw action ``(B, act_dim)``; None without an action embedding (HGN, INP-HGN)."""
+        if self.action_net is None:
+            return None
+        if self.action_embedding_form == "affine":
+            # (B, n * act_dim) -> (B, n, act_dim) @ (B, act_dim, 1) -> (B, n)
+            gain = self.action_net(x_normalized).unflatten(-1, (self.latent_dim, self.act_dim))
+            return (gain @ (action / self.act_std)[..., None]).squeeze(-1)
+        inputs = th.cat([x_normalized, self.normalize_act(action)], -1)
+        if self.action_embedding_form == "paper":
+            return self.action_net(inputs)
+        # A(x, a) - A(x, 0) in one pass: (2, B, obs_dim + act_dim) -> (2, B, n)
+        at_zero = th.cat([x_normalized, self.normalize_act(th.zeros_like(action))], -1)
+        forces = self.action_net(th.stack([inputs, at_zero]))
+        return forces[0] - forces[1]
+
+    def hamiltonian(self, latent: th.Tensor) -> th.Tensor:
+        """The learned H ``(B,)`` at the latent states ``(B, 2n)``; INP-HGN's H(q, p, a) at zero action."""
+        if self.action_mode == "hamiltonian":
+            zero = self.normalize_act(latent.new_zeros(*latent.shape[:-1], self.act_dim))
+            latent = th.cat([latent, zero], -1)
+        return self.hamiltonian_net(latent)
+
     def _step_normalized(self, s: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One latent step from s (B, 2n); also returns the decoded normalized observation x_t (B, obs_dim)."""
         x_t = self.decoder(s)
@@ -179,12 +235,12 @@ class HamiltonianGenerativeNetwork(WorldModel):
             inputs = [q, p, a] if self.action_mode == "hamiltonian" else [q, p]
             # (B, 2n [+ act_dim]) -> dH/d(inputs); the action's derivative is not used
             if self.hamiltonian_gradient == "analytic":
-                grad = self.hamiltonian.gradient(th.cat(inputs, -1))
+                grad = self.hamiltonian_net.gradient(th.cat(inputs, -1))
             else:
-                grad = autograd_input_gradient(self.hamiltonian, th.cat(inputs, -1))
+                grad = autograd_input_gradient(self.hamiltonian_net, th.cat(inputs, -1))
             return grad[..., : self.latent_dim], grad[..., self.latent_dim : 2 * self.latent_dim]
 
-        force = self.action_embedding(th.cat([x_t, a], -1)) if self.action_embedding is not None else None
+        force = self.force(x_t, action)
         q_next, p_next = INTEGRATORS[self.integrator](gradient, q, p, self.time_step, force)
         return th.cat([q_next, p_next], -1), x_t
 
@@ -213,10 +269,14 @@ class HamiltonianGenerativeNetwork(WorldModel):
 
     def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         # One decoder pass per state: the step needs the decoded observation anyway.
-        return self.denormalize_obs(self._unroll(self.encode(observations), actions)[1])
+        frames = self._frames(observations)
+        decoded = self.denormalize_obs(self._unroll(self.encode(frames), actions)[1])
+        if self.decoding == "delta":
+            # x_hat_t = x_0 + d(s_t) - d(s_0): (B, obs_dim) -> (B, 1, obs_dim) against (B, T + 1, obs_dim)
+            decoded = decoded + (frames[:, -1].to(decoded.dtype) - decoded[:, 0])[:, None]
+        return decoded
 
-    def loss(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
-        self._check_window(observations, actions)
+    def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         k = self.n_encoder_frames
         target = self.normalize_obs(observations[:, k - 1 :])  # (B, T + 2 - k, obs_dim)
         mean, log_var = self._encoder_stats(self.normalize_obs(observations[:, :k]))
@@ -233,7 +293,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
             residual = p[:, :-1] - (q[:, :-1] - q[:, 1:])
             constraints["poisson"] = residual.norm(dim=-1).mean() - self.thresholds["poisson"]
         if "action_norm" in self.thresholds:
-            norm = th.sqrt(sum((w**2).sum() for w in self.action_embedding.parameters()))
+            norm = th.sqrt(sum((w**2).sum() for w in self.action_net.parameters()))
             constraints["action_norm"] = norm - self.thresholds["action_norm"]
         if "contrastive" in self.thresholds:
             # Encode every true observation of the window: (B, T, obs_dim) -> (B * T, 2n) -> (B, T, 2n)
@@ -243,9 +303,9 @@ class HamiltonianGenerativeNetwork(WorldModel):
             gap = (encoded - states[:, 1:]).norm(dim=-1).mean()
             constraints["contrastive"] = gap - self.thresholds["contrastive"]
         loss, metrics = self.geco(kl, constraints)
-        metrics.update({"loss": loss.item(), "kl": kl.item(), "mae_normalized": error.abs().mean().item()})
+        metrics.update({"loss": loss.detach(), "kl": kl.detach(), "mae_normalized": error.detach().abs().mean()})
         if self.raw_dt is not None:
-            metrics["dt"] = float(self.time_step.item())
+            metrics["dt"] = self.time_step.detach()
         return loss, metrics
 
 
@@ -258,6 +318,10 @@ def _register() -> None:
     register_world_model("achgn_star", HamiltonianGenerativeNetwork, learn_dt=True)
     register_world_model("hgn", HamiltonianGenerativeNetwork, action_mode="none")
     register_world_model("inp_hgn", HamiltonianGenerativeNetwork, action_mode="hamiltonian")
+    # The paper's eq. 3 as written, decoded absolutely: the rows that reproduce its Table 2.
+    paper = {"action_embedding": "paper", "decoding": "absolute"}
+    register_world_model("achgn_paper", HamiltonianGenerativeNetwork, **paper)
+    register_world_model("achgn_star_paper", HamiltonianGenerativeNetwork, learn_dt=True, **paper)
     register_world_model("achgn_poiss", HamiltonianGenerativeNetwork, poisson=True)
     register_world_model("achgn_act", HamiltonianGenerativeNetwork, action_norm=True)
     register_world_model("achgn_contr", HamiltonianGenerativeNetwork, contrastive=True)

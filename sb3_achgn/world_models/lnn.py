@@ -247,15 +247,14 @@ class LagrangianNetwork(WorldModel):
         """``(B, 2n) -> (B, obs_dim)`` in raw observation units."""
         return self.spec.generalized_to_obs(latent[..., : self.n], latent[..., self.n :])
 
-    def loss(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
+    def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Open-loop error over the whole window ``(B, T + 1, obs_dim)`` in normalized units, averaged (like DNN's)."""
-        self._check_window(observations, actions)
         observations = observations.to(self.obs_mean.dtype)
         predictions = self.rollout(observations[:, 0], actions)  # (B, T + 1, obs_dim); entry 0 is exact
         error = self.normalize_obs(predictions) - self.normalize_obs(observations)
         mae = error.abs().mean()
         loss = mae if self.loss_type == "l1" else error.pow(2).mean()
-        return loss, {"loss": loss.item(), "mae_normalized": mae.item()}
+        return loss, {"loss": loss.detach(), "mae_normalized": mae.detach()}
 
 
 register_world_model("lnn", LagrangianNetwork)

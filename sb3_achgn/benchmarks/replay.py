@@ -1,0 +1,395 @@
+"""``python -m sb3_achgn.benchmarks.replay``: world-model error on SAC replay data, absolute against delta decoding.
+
+What it measures: the data ACHGNDyna's world model learns from are an agent's own episodes, not uniform random
+actions. For each env, SB3's SAC (default settings, ``learning_starts`` and ``seed`` given) runs for
+``--sac-steps`` steps and every finished episode is recorded in order (observations, the actions ``env.step``
+received, rewards) as a :class:`TrajectoryDataset`, saved in the output folder and reused by later runs with the
+same settings, so the data stay fixed. Whole episodes are split into train and test; each model (AC-HGN with its
+defaults, AC-HGN in the paper's form, the residual MLP as reference) trains on 16-step windows of the training
+episodes for a fixed number of gradient steps, then predicts the held-out 32-step windows open loop twice, with
+``decoding = "absolute"`` (x_hat_t = d(s_t)) and ``"delta"`` (x_hat_t = x_0 + d(s_t) - d(s_0)) on the same
+weights: training does not depend on it. Reported per env, model and decoding: the reconstruction error
+|d(e(x)) - x| alone, the 1-step error and the 32-step open-loop error, with 95% confidence intervals over windows.
+
+Actions are stored in the env's units (Pendulum-v1: [-2, 2]; the seven systems: [-1, 1]), not SAC's rescaled
+[-1, 1] that ACHGNDyna feeds its model. For these symmetric boxes the two differ by a constant factor, which the
+models' action normalization (mean and standard deviation of the training actions) removes.
+
+Outputs in ``--output``: ``<env>-sac<steps>-starts<learning_starts>-seed<seed>.npz`` (the dataset) and ``.json``
+(its settings and SAC's episode returns), ``results.csv``, ``per_step.csv``, ``table.md`` / ``table.json``,
+``error_per_step.png`` and the trained models under ``models/<env>_<model>.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from matplotlib import colormaps
+from rich.console import Console
+from rich.markdown import Markdown
+from stable_baselines3 import SAC
+from tqdm.auto import tqdm
+
+from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.plots import subplots
+from sb3_achgn.benchmarks.supervised import parse_models
+from sb3_achgn.benchmarks.supervised_results import fmt
+from sb3_achgn.data import TrajectoryDataset, Windows
+from sb3_achgn.data.preview import default_output
+from sb3_achgn.envs import make, resolve_env_id
+from sb3_achgn.envs.systems import find_system
+from sb3_achgn.world_models import (
+    TrainerConfig,
+    TrainingDivergedError,
+    WorldModel,
+    WorldModelTrainer,
+    evaluate,
+    make_world_model,
+    predict,
+    save_world_model,
+)
+
+DECODINGS = ("absolute", "delta")
+MODELS = "achgn,achgn_paper,dnn_residual"
+TEST_STEPS = 32
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Keeps every finished episode: observations ``(L + 1, obs_dim)``, the actions ``env.step`` received
+    ``(L, act_dim)`` (the env's units) and the rewards ``(L,)``; an episode still running is not kept."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._observations: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+        self._rewards: list[float] = []
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        observation, info = self.env.reset(**kwargs)
+        self._observations, self._actions, self._rewards = [np.array(observation, dtype=np.float64)], [], []
+        return observation, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        self._actions.append(np.array(action, dtype=np.float32).reshape(self.action_space.shape))
+        self._observations.append(np.array(observation, dtype=np.float64))
+        self._rewards.append(float(reward))
+        if terminated or truncated:
+            episode = (np.stack(self._observations), np.stack(self._actions), np.array(self._rewards))
+            self.episodes.append(episode)
+        return observation, reward, terminated, truncated, info
+
+
+def collect_sac_dataset(
+    env_name: str, steps: int, seed: int, learning_starts: int = 1000, progress: bool = False
+) -> tuple[TrajectoryDataset, dict[str, Any]]:
+    """Run SAC for ``steps`` env steps and return its finished episodes as a dataset, and what the run did."""
+    env = EpisodeRecorder(make(env_name))
+    spec = find_system(env_name)
+    start = time.perf_counter()
+    agent = SAC("MlpPolicy", env, learning_starts=learning_starts, seed=seed, device="cpu")
+    agent.learn(total_timesteps=steps, progress_bar=progress)
+    seconds = time.perf_counter() - start
+    lengths = sorted({len(actions) for _, actions, _ in env.episodes})
+    if not lengths:
+        raise ValueError(f"no episode of {env_name} finished in {steps} steps; give SAC more steps")
+    if len(lengths) > 1:
+        raise ValueError(f"episodes of {env_name} have different lengths {lengths}; a dataset needs equal ones")
+    observations, actions, rewards = (np.stack(arrays) for arrays in zip(*env.episodes, strict=True))
+    dataset = TrajectoryDataset(
+        observations,
+        actions,
+        rewards,
+        system=spec.name if spec is not None else env.unwrapped.spec.id,
+        dt=float(env.unwrapped.dt),
+        seed=seed,
+        actions_source="given",
+    )
+    info = {
+        "sac_seconds": seconds,
+        "episode_returns": rewards.sum(1).tolist(),
+        "dropped_steps": steps - rewards.size,
+    }
+    env.close()
+    return dataset, info
+
+
+def load_or_collect(
+    env_name: str, steps: int, learning_starts: int, seed: int, output: Path, progress: bool
+) -> tuple[TrajectoryDataset, dict[str, Any]]:
+    """The saved dataset of these settings in ``output`` if there is one, else a new SAC run (saved there)."""
+    settings = {"env": resolve_env_id(env_name), "sac_steps": steps, "learning_starts": learning_starts, "seed": seed}
+    stem = f"{env_name.replace('/', '_')}-sac{steps}-starts{learning_starts}-seed{seed}"
+    data_path, info_path = output / f"{stem}.npz", output / f"{stem}.json"
+    if data_path.exists() and info_path.exists():
+        info = json.loads(info_path.read_text())
+        if info.get("settings") == settings:
+            return TrajectoryDataset.load(data_path), {**info, "path": data_path.name, "reused": True}
+    dataset, info = collect_sac_dataset(env_name, steps, seed, learning_starts, progress)
+    dataset.save(data_path)
+    info = {"settings": settings, **info}
+    info_path.write_text(json.dumps(info, indent=2) + "\n")
+    return dataset, {**info, "path": data_path.name, "reused": False}
+
+
+def _mean_ci(values: np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of its normal 95% confidence interval (inf where any value is not finite)."""
+    if not np.all(np.isfinite(values)):
+        return float("inf"), float("inf")
+    return float(values.mean()), float(1.96 * values.std(ddof=1) / np.sqrt(len(values)))
+
+
+@th.no_grad()
+def reconstruction_errors(model: WorldModel, windows: Windows) -> np.ndarray:
+    """``(W,)`` MAE of d(e(x)) against x over every observation of each window, in raw units."""
+    model.eval()
+    parameter = next(model.parameters())
+    observations = th.tensor(windows.observations, dtype=parameter.dtype, device=parameter.device)
+    # (W, T + 1, obs_dim) -> (W * (T + 1), 1, obs_dim): each observation encoded on its own
+    flat = observations.reshape(-1, 1, observations.shape[-1])
+    errors = (model.decode(model.encode(flat)) - flat[:, 0]).abs().mean(-1)
+    return errors.reshape(observations.shape[:2]).mean(1).cpu().double().numpy()
+
+
+def decoding_rows(model: WorldModel, test: Windows) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
+    """One row per decoding of the trained ``model`` on the test windows, and its MAE per predicted step."""
+    trained_decoding = model.decoding
+    reconstruction, reconstruction_ci = _mean_ci(reconstruction_errors(model, test))
+    rows, per_step = [], {}
+    try:
+        for decoding in DECODINGS:
+            model.decoding = decoding
+            result = evaluate(model, test)
+            # (W, T + 1, obs_dim) -> the error of the first predicted step per window (W,)
+            first = np.abs(predict(model, test)[:, 1] - test.observations[:, 1]).mean(-1)
+            one_step, one_step_ci = _mean_ci(first)
+            rows.append(
+                dict(
+                    decoding=decoding,
+                    reconstruction_mae=reconstruction,
+                    reconstruction_ci95=reconstruction_ci,
+                    one_step_mae=one_step,
+                    one_step_ci95=one_step_ci,
+                    mae=result.mae,
+                    ci95=result.ci95,
+                    n_windows=result.n_windows,
+                )
+            )
+            per_step[decoding] = result.per_step
+    finally:
+        model.decoding = trained_decoding
+    return rows, per_step
+
+
+def train_world_model(name: str, env_name: str, train: Windows, args: argparse.Namespace) -> dict[str, Any]:
+    """Train ``name`` on the windows for the whole budget (no early stopping); the model and what training did."""
+    th.manual_seed(args.seed)  # the same initialisation seed for every model
+    spec = find_system(env_name)
+    env = None if spec is not None else make(env_name)
+    model = make_world_model(name, system=spec.name) if spec is not None else make_world_model(name, env=env)
+    config = TrainerConfig(
+        gradient_steps=args.gradient_steps,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        patience=0,
+        progress_bar=not args.no_progress,
+    )
+    trainer = WorldModelTrainer(model, config)
+    start = time.perf_counter()
+    try:
+        steps, status = trainer.fit(train).steps, "ok"
+    except TrainingDivergedError as error:  # the model holds its last good state; test that one
+        tqdm.write(f"{env_name}/{name} diverged: {error}")
+        steps, status = None, "diverged"
+    return dict(
+        model=model,
+        trained_decoding=model.decoding,
+        train_seconds=time.perf_counter() - start,
+        steps=steps,
+        nonfinite_steps=trainer.nonfinite_steps,
+        status=status,
+    )
+
+
+def parse_budgets(text: str, envs: list[str]) -> dict[str, int]:
+    """``--sac-steps``: one number for every env, or ``ENV=STEPS`` entries, comma-separated, one per env."""
+    if "=" not in text:
+        return dict.fromkeys(envs, int(text))
+    given = {}
+    for entry in (entry.strip() for entry in text.split(",") if entry.strip()):
+        env, _, steps = entry.partition("=")
+        given[resolve_env_id(env.strip())] = int(steps)
+    missing = [env for env in envs if resolve_env_id(env) not in given]
+    if missing:
+        raise ValueError(f"--sac-steps gives no budget for {', '.join(missing)}")
+    return {env: given[resolve_env_id(env)] for env in envs}
+
+
+def error_plot(per_step: dict[tuple[str, str, str], np.ndarray], path: Path) -> Path:
+    """One panel per env: MAE per predicted step, a colour per model, solid for delta and dashed for absolute."""
+    envs = list(dict.fromkeys(env for env, _, _ in per_step))
+    models = list(dict.fromkeys(model for _, model, _ in per_step))
+    figure, axes = subplots(1, len(envs), figsize=(4.6 * len(envs), 3.4), squeeze=False)
+    colours = colormaps.get_cmap("tab10")
+    for axis, env in zip(axes.flat, envs, strict=True):
+        for i, model in enumerate(models):
+            for decoding, style in (("delta", "-"), ("absolute", "--")):
+                errors = per_step[env, model, decoding]
+                steps = np.arange(1, len(errors) + 1)
+                axis.plot(steps, errors, style, color=colours(i % 10), label=f"{model}, {decoding}")
+        axis.set_yscale("log")
+        axis.set_title(env)
+        axis.set_xlabel("predicted step")
+        axis.set_ylabel("MAE (raw units)")
+    axes.flat[0].legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    return path
+
+
+def write_csv(path: Path, lines: list[dict[str, Any]]) -> Path:
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(lines[0]))
+        writer.writeheader()
+        writer.writerows({key: "" if value is None else value for key, value in line.items()} for line in lines)
+    return path
+
+
+def markdown_report(head: str, datasets: dict[str, dict[str, Any]], rows: list[dict[str, Any]]) -> str:
+    lines = [head, "", "| env | dataset | episodes (train / test) | steps per episode | SAC return, first / last |"]
+    lines.append("|---|---|---:|---:|---:|")
+    for env, info in datasets.items():
+        returns = info["episode_returns"]
+        source = f"`{info['path']}`" + (" (reused)" if info["reused"] else "")
+        lines.append(
+            f"| {env} | {source} | {info['n_train']} / {info['n_test']} | {info['length']} | "
+            f"{returns[0]:.1f} / {returns[-1]:.1f} |"
+        )
+    lines += [
+        "",
+        "| env | model | decoding | reconstruction MAE | 1-step MAE | 32-step MAE |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for row in rows:
+        cells = [
+            f"{fmt(row[key + 'mae'])} ± {fmt(row[key + 'ci95'], 2)}" for key in ("reconstruction_", "one_step_", "")
+        ]
+        default = " (default)" if row["decoding"] == row["trained_decoding"] else ""
+        lines.append(f"| {row['env']} | {row['model']} | {row['decoding']}{default} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m sb3_achgn.benchmarks.replay", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--env", default=None, help="comma-separated short names or Gymnasium ids: Pendulum-v1,pendulum"
+    )
+    parser.add_argument("--sac-steps", default="6000", help="SAC steps: one number, or ENV=STEPS,ENV=STEPS per env")
+    parser.add_argument("--learning-starts", type=int, default=1000, help="SAC's learning_starts")
+    parser.add_argument(
+        "--dataset", type=Path, action="append", default=None, help="a saved dataset instead of a SAC run (repeatable)"
+    )
+    parser.add_argument("--models", default=MODELS, help=f"comma-separated world models (default: {MODELS})")
+    parser.add_argument("--gradient-steps", type=int, default=3000, help="optimizer steps per model, no early stop")
+    parser.add_argument("--batch-size", type=int, default=64, help="training windows per gradient step")
+    parser.add_argument("--window-steps", type=int, default=16, help="steps of the training windows")
+    parser.add_argument("--window-stride", type=int, default=1, help="steps between training window starts")
+    parser.add_argument("--test-fraction", type=float, default=0.3, help="fraction of episodes held out for testing")
+    parser.add_argument("--seed", type=int, default=0, help="seeds SAC, the split, model initialisation and batches")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/replay-<time>)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if (args.env is None) == (args.dataset is None):
+        parser.error("give either --env (SAC runs) or --dataset (saved datasets)")
+    try:
+        models = parse_models(args.models)
+        envs = [name.strip() for name in args.env.split(",") if name.strip()] if args.env else []
+        budgets = parse_budgets(args.sac_steps, envs)
+    except ValueError as error:
+        parser.error(str(error))
+    th.set_num_threads(args.torch_threads)
+    output: Path = args.output or default_output("replay")
+    output.mkdir(parents=True, exist_ok=True)
+    progress = not args.no_progress
+
+    data: dict[str, tuple[TrajectoryDataset, dict[str, Any]]] = {}
+    for env in envs:
+        data[env] = load_or_collect(env, budgets[env], args.learning_starts, args.seed, output, progress)
+    for path in args.dataset or []:
+        dataset = TrajectoryDataset.load(path)
+        data[dataset.system] = dataset, {"path": str(path), "reused": True}
+
+    rows: list[dict[str, Any]] = []
+    per_step: dict[tuple[str, str, str], np.ndarray] = {}
+    datasets: dict[str, dict[str, Any]] = {}
+    for env, (dataset, info) in data.items():
+        train, test = dataset.split(args.test_fraction, args.seed)
+        # Copies: overlapping windows are read-only views of the episodes, which torch warns about
+        train_windows = Windows(*(np.array(array) for array in train.windows(args.window_steps, args.window_stride)))
+        test_windows = test.test_windows(steps=TEST_STEPS)
+        datasets[env] = {**info, "n_train": train.n_trajectories, "n_test": test.n_trajectories}
+        datasets[env] |= {"length": dataset.length, "system": dataset.system, "dt": dataset.dt}
+        datasets[env]["episode_returns"] = dataset.rewards.sum(1).tolist()  # in the order SAC ran them
+        for name in models:
+            run = train_world_model(name, env, train_windows, args)
+            model = run.pop("model")
+            found, errors = decoding_rows(model, test_windows)
+            for row in found:
+                rows.append({"env": env, "model": name, **row, **run})
+                per_step[env, name, row["decoding"]] = errors[row["decoding"]]
+                if progress:
+                    tqdm.write(f"{env}/{name}/{row['decoding']}: 32-step MAE {fmt(row['mae'])}")
+            metadata = {"benchmark": "replay", "dataset": info["path"], "seed": args.seed}
+            save_world_model(model, output / "models" / f"{env.replace('/', '_')}_{name}.pt", metadata=metadata)
+
+    machine = machine_info()
+    command = command_line("sb3_achgn.benchmarks.replay", argv)
+    head = (
+        f"## World-model error on SAC replay data: absolute against delta decoding\n\n`{command}`\n\n"
+        f"{machine_line(machine)}\n\n"
+        f"Data: SB3's SAC (default settings, learning_starts {args.learning_starts}, seed {args.seed}), every finished "
+        f"episode recorded; episodes split {1 - args.test_fraction:.0%} / {args.test_fraction:.0%} into train / test. "
+        f"Each model trains for {args.gradient_steps} gradient steps (batch {args.batch_size}, no early stopping) on "
+        f"{args.window_steps}-step windows (stride {args.window_stride}) of the training episodes, then predicts the "
+        f"non-overlapping {TEST_STEPS}-step windows of the test episodes open loop with both decodings on the same "
+        "weights. MAE in raw observation units, ± the 95% CI over windows; 32-step MAE: the mean over the 32 predicted "
+        "steps. Reconstruction: |d(e(x)) - x| over every observation of the test windows (the same for both "
+        "decodings; the MLP's decoder is exact up to rounding)."
+    )
+    markdown = markdown_report(head, datasets, rows)
+    write_csv(output / "results.csv", rows)
+    steps_csv = [
+        {"env": env, "model": model, "decoding": decoding, "step": step, "mae": float(mae)}
+        for (env, model, decoding), errors in per_step.items()
+        for step, mae in enumerate(errors, start=1)
+    ]
+    write_csv(output / "per_step.csv", steps_csv)
+    error_plot(per_step, output / "error_per_step.png")
+    settings = {key: str(value) if isinstance(value, Path) else value for key, value in vars(args).items()}
+    settings["dataset"] = [str(path) for path in args.dataset] if args.dataset else None
+    report = dict(command=command, machine=machine, settings=settings, datasets=datasets, rows=rows)
+    report["per_step"] = {"/".join(key): errors.tolist() for key, errors in per_step.items()}
+    json_path, _ = write_report(output, "table", report, markdown)
+    console = Console()
+    console.print(Markdown(markdown))
+    console.print(f"Written to [bold]{json_path.parent}[/bold]")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""The replay benchmark on a tiny budget: real env episodes, a fixed seeded dataset, both decodings, its report."""
+
+import csv
+import shutil
+import statistics
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_achgn.benchmarks import replay
+from sb3_achgn.data import TrajectoryDataset
+from sb3_achgn.envs import get_physics_spec, make
+from sb3_achgn.world_models import load_world_model
+
+MODELS = ["achgn", "achgn_paper", "dnn_residual"]
+# Two 200-step episodes of Pendulum-v1, SAC learning after 100 steps; 20 gradient steps per world model.
+TINY = ["--env", "Pendulum-v1", "--sac-steps", "400", "--learning-starts", "100", "--gradient-steps", "20"]
+TINY += ["--no-progress"]
+
+
+def read_csv(path):
+    with path.open(newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def dataset_file(output):
+    (path,) = output.glob("*.npz")
+    return path
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    output = tmp_path_factory.mktemp("replay")
+    return replay.main([*TINY, "--output", str(output)]), output
+
+
+def test_report_files_and_rows(smoke):
+    report, output = smoke
+    for name in ("results.csv", "per_step.csv", "table.md", "table.json", "error_per_step.png"):
+        assert (output / name).stat().st_size > 0, name
+    rows = read_csv(output / "results.csv")
+    expected = [("Pendulum-v1", model, decoding) for model in MODELS for decoding in ("absolute", "delta")]
+    assert [(row["env"], row["model"], row["decoding"]) for row in rows] == expected
+    table = (output / "table.md").read_text()
+    assert report["command"] in table and "Machine:" in table
+    for _, model, decoding in expected:
+        assert f"| Pendulum-v1 | {model} | {decoding}" in table
+    for row in rows:
+        assert int(row["n_windows"]) == 6 and int(row["steps"]) == 20  # one 200-step test episode, 32-step windows
+        assert all(np.isfinite(float(row[key])) for key in ("reconstruction_mae", "one_step_mae", "mae"))
+    per_step = read_csv(output / "per_step.csv")
+    assert len(per_step) == len(rows) * 32
+    delta = [float(r["mae"]) for r in per_step if r["model"] == "achgn" and r["decoding"] == "delta"]
+    assert statistics.fmean(delta) == pytest.approx(float(rows[1]["mae"]), rel=1e-9)
+    assert delta[0] == pytest.approx(float(rows[1]["one_step_mae"]), rel=1e-6)
+    by_key = {(row["model"], row["decoding"]): row for row in rows}
+    # The MLP's latent state is the observation, so both decodings are the same; AC-HGN's round trip is not exact.
+    dnn_mae = [float(by_key["dnn_residual", decoding]["mae"]) for decoding in ("absolute", "delta")]
+    assert dnn_mae[0] == pytest.approx(dnn_mae[1], rel=1e-6)
+    assert float(by_key["dnn_residual", "delta"]["reconstruction_mae"]) < 1e-6
+    assert float(by_key["achgn", "delta"]["reconstruction_mae"]) > 1e-3
+    assert by_key["achgn", "absolute"]["one_step_mae"] != by_key["achgn", "delta"]["one_step_mae"]
+    assert by_key["achgn", "delta"]["trained_decoding"] == "delta"
+    assert by_key["achgn_paper", "delta"]["trained_decoding"] == "absolute"
+    for model in MODELS:
+        assert (output / "models" / f"Pendulum-v1_{model}.pt").exists()
+
+
+def test_pendulum_v1_episodes_are_env_trajectories(smoke):
+    _, output = smoke
+    dataset = TrajectoryDataset.load(dataset_file(output))
+    assert dataset.system == "Pendulum-v1" and dataset.dt == 0.05 and dataset.seed == 0
+    assert dataset.observations.shape == (2, 201, 3) and dataset.actions.shape == (2, 200, 1)
+    # Actions in the env's units, [-2, 2], not SAC's rescaled [-1, 1]
+    assert np.abs(dataset.actions).max() > 1.0 and np.abs(dataset.actions).max() <= 2.0
+    env = gym.make("Pendulum-v1")
+    first, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(dataset.observations[0, 0], first)  # SAC's seeded first reset
+    for obs, actions, rewards in zip(dataset.observations, dataset.actions, dataset.rewards, strict=True):
+        for t, action in enumerate(actions):
+            env.unwrapped.state = np.array([np.arctan2(obs[t, 1], obs[t, 0]), obs[t, 2]])
+            next_obs, reward, *_ = env.step(action)
+            np.testing.assert_allclose(next_obs, obs[t + 1], atol=1e-5)
+            assert reward == pytest.approx(rewards[t], abs=1e-4)
+
+
+def test_package_pendulum_episodes_are_env_trajectories():
+    dataset, info = replay.collect_sac_dataset("pendulum", 1000, seed=0, learning_starts=900)
+    spec = get_physics_spec("pendulum")
+    assert dataset.system == "pendulum" and dataset.dt == spec.dt and info["dropped_steps"] == 0
+    assert dataset.observations.shape == (1, 1001, spec.obs_dim) and np.abs(dataset.actions).max() <= 1.0
+    env = make("pendulum")
+    env.reset(seed=0)
+    obs, actions, rewards = dataset.observations[0], dataset.actions[0], dataset.rewards[0]
+    for t, action in enumerate(actions):
+        env.unwrapped.set_state(*spec.obs_to_generalized(obs[t]))
+        next_obs = env.step(action)[0]
+        np.testing.assert_allclose(next_obs, obs[t + 1], atol=1e-9)
+        assert env.unwrapped.reward_fn(obs[t], action, obs[t + 1]) == pytest.approx(rewards[t], abs=1e-9)
+    assert info["episode_returns"] == pytest.approx([rewards.sum()])
+
+
+def test_same_seed_same_dataset():
+    first, _ = replay.collect_sac_dataset("Pendulum-v1", 200, seed=3, learning_starts=100)
+    again, _ = replay.collect_sac_dataset("Pendulum-v1", 200, seed=3, learning_starts=100)
+    other, _ = replay.collect_sac_dataset("Pendulum-v1", 200, seed=4, learning_starts=100)
+    for name in ("observations", "actions", "rewards"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(again, name))
+    assert not np.allclose(first.actions, other.actions)
+
+
+def test_rerun_reuses_the_saved_dataset(smoke, tmp_path, monkeypatch):
+    _, output = smoke
+    saved = dataset_file(output)
+    for path in (saved, saved.with_suffix(".json")):
+        shutil.copy2(path, tmp_path / path.name)
+    stamp = (tmp_path / saved.name).stat().st_mtime_ns
+
+    def no_sac(*args, **kwargs):
+        raise RuntimeError("SAC ran although the dataset was saved")
+
+    monkeypatch.setattr(replay, "SAC", no_sac)
+    report = replay.main([*TINY, "--gradient-steps", "2", "--output", str(tmp_path)])
+    assert report["datasets"]["Pendulum-v1"]["reused"] is True
+    assert (tmp_path / saved.name).stat().st_mtime_ns == stamp
+    assert "(reused)" in (tmp_path / "table.md").read_text()
+    with pytest.raises(RuntimeError, match="SAC ran"):  # another seed is other data: SAC must run
+        replay.main([*TINY, "--seed", "1", "--output", str(tmp_path)])
+
+
+@pytest.mark.parametrize("model_name", MODELS)
+def test_delta_is_absolute_plus_offset(smoke, model_name):
+    _, output = smoke
+    model = load_world_model(output / "models" / f"Pendulum-v1_{model_name}.pt")
+    windows = TrajectoryDataset.load(dataset_file(output)).test_windows()
+    x0 = th.tensor(windows.observations[:, 0], dtype=th.float32)
+    actions = th.tensor(windows.actions, dtype=th.float32)
+    with th.no_grad():
+        model.decoding = "absolute"
+        absolute = model.rollout(x0, actions)
+        model.decoding = "delta"
+        delta = model.rollout(x0, actions)
+        offset = x0 - model.decode(model.encode(x0[:, None]))  # x_0 - d(s_0), (W, obs_dim)
+    # (W, obs_dim) -> (W, 1, obs_dim) against every step of (W, T + 1, obs_dim)
+    th.testing.assert_close(delta, absolute + offset[:, None], atol=1e-5, rtol=1e-5)
+    th.testing.assert_close(delta[:, 0], x0, atol=1e-5, rtol=0)
+    if model_name.startswith("achgn"):
+        assert offset.abs().mean() > 1e-3  # the round trip is not exact, so the two decodings differ
+
+
+def test_parse_budgets():
+    envs = ["Pendulum-v1", "pendulum"]
+    assert replay.parse_budgets("500", envs) == {"Pendulum-v1": 500, "pendulum": 500}
+    budgets = replay.parse_budgets("Pendulum-v1=6000,sb3_achgn/Pendulum-v0=10000", envs)
+    assert budgets == {"Pendulum-v1": 6000, "pendulum": 10000}
+    with pytest.raises(ValueError, match="pendulum"):
+        replay.parse_budgets("Pendulum-v1=6000", envs)
