@@ -2,6 +2,7 @@
 
 import pytest
 
+from sb3_achgn.data import Windows, generate_trajectories
 from sb3_achgn.envs import SYSTEMS
 
 
@@ -9,3 +10,15 @@ from sb3_achgn.envs import SYSTEMS
 def system(request: pytest.FixtureRequest) -> str:
     """Each of the seven systems in turn, as dm_control's suite tests iterate over tasks."""
     return request.param
+
+
+@pytest.fixture(scope="module")
+def windows() -> Windows:
+    """Tiny cartpole training windows: 8 trajectories of 60 steps, 8-step windows every 4 steps."""
+    return generate_trajectories("cartpole", 8, 60, seed=0).windows(8, stride=4)
+
+
+@pytest.fixture(scope="module")
+def val() -> Windows:
+    """Held-out cartpole test windows (32 steps) from other trajectories."""
+    return generate_trajectories("cartpole", 4, 64, seed=9).test_windows()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_achgn.data import Windows, generate_trajectories
+from sb3_achgn.data import Windows
 from sb3_achgn.world_models import (
     CheckpointMismatchError,
     WorldModelEnsemble,
@@ -26,16 +26,6 @@ def small_kwargs(name: str) -> dict:
 
 def ensemble(name: str = "achgn", size: int = 3, elites: int = 2, seed: int = 0, **kwargs) -> WorldModelEnsemble:
     return WorldModelEnsemble(name, size, elites, system="cartpole", seed=seed, **{**small_kwargs(name), **kwargs})
-
-
-@pytest.fixture(scope="module")
-def windows() -> Windows:
-    return generate_trajectories("cartpole", 8, 60, seed=0).windows(8, stride=4)
-
-
-@pytest.fixture(scope="module")
-def val() -> Windows:
-    return generate_trajectories("cartpole", 4, 64, seed=9).test_windows()
 
 
 def tensors(windows: Windows, n: int) -> tuple[th.Tensor, th.Tensor]:

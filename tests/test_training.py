@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_achgn.data import Windows, generate_trajectories
+from sb3_achgn.data import Windows
 from sb3_achgn.world_models import (
     TrainingDivergedError,
     WorldModelEnsemble,
@@ -19,16 +19,6 @@ from sb3_achgn.world_models import (
 def build(name: str = "dnn_residual", seed: int = 0):
     th.manual_seed(seed)
     return make_world_model(name, system="cartpole", hidden_sizes=(32, 32))
-
-
-@pytest.fixture(scope="module")
-def windows() -> Windows:
-    return generate_trajectories("cartpole", 8, 60, seed=0).windows(8, stride=4)
-
-
-@pytest.fixture(scope="module")
-def val() -> Windows:
-    return generate_trajectories("cartpole", 4, 64, seed=9).test_windows()
 
 
 def batch(windows: Windows, start: int, size: int = 8) -> tuple[th.Tensor, th.Tensor]:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_achgn.data import Windows, generate_trajectories
+from sb3_achgn.data import generate_trajectories
 from sb3_achgn.world_models import (
     GECO,
     WORLD_MODELS,
@@ -36,11 +36,6 @@ def small_kwargs(name: str) -> dict:
 def build(name: str, system: str = "cartpole", seed: int = 0, **kwargs):
     th.manual_seed(seed)
     return make_world_model(name, system=system, **{**small_kwargs(name), **kwargs})
-
-
-@pytest.fixture(scope="module")
-def windows() -> Windows:
-    return generate_trajectories("cartpole", 8, 60, seed=0).windows(8, stride=4)
 
 
 @pytest.mark.parametrize("name", list(WORLD_MODELS))

@@ -11,6 +11,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from rich.console import Console
+from rich.markdown import Markdown
+
 _PACKAGES = ("sb3-achgn", "numpy", "mujoco", "gymnasium", "torch", "stable-baselines3")
 
 
@@ -54,6 +57,15 @@ def write_report(output: Path, name: str, report: dict[str, Any], markdown: str)
     json_path.write_text(json.dumps(report, indent=2) + "\n")
     md_path.write_text(markdown)
     return json_path, md_path
+
+
+def publish(output: Path, name: str, report: dict[str, Any], markdown: str) -> Path:
+    """Write the report (:func:`write_report`), print its Markdown to the console and say where it went."""
+    json_path, _ = write_report(output, name, report, markdown)
+    console = Console()
+    console.print(Markdown(markdown))
+    console.print(f"Written to [bold]{json_path.parent}[/bold]")
+    return json_path
 
 
 def machine_line(machine: dict[str, Any]) -> str:

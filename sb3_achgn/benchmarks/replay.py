@@ -33,12 +33,10 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from matplotlib import colormaps
-from rich.console import Console
-from rich.markdown import Markdown
 from stable_baselines3 import SAC
 from tqdm.auto import tqdm
 
-from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
 from sb3_achgn.benchmarks.plots import subplots
 from sb3_achgn.benchmarks.supervised import parse_models
 from sb3_achgn.benchmarks.supervised_results import fmt
@@ -384,10 +382,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     settings["dataset"] = [str(path) for path in args.dataset] if args.dataset else None
     report = dict(command=command, machine=machine, settings=settings, datasets=datasets, rows=rows)
     report["per_step"] = {"/".join(key): errors.tolist() for key, errors in per_step.items()}
-    json_path, _ = write_report(output, "table", report, markdown)
-    console = Console()
-    console.print(Markdown(markdown))
-    console.print(f"Written to [bold]{json_path.parent}[/bold]")
+    publish(output, "table", report, markdown)
     return report
 
 

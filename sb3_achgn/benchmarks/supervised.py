@@ -30,11 +30,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 import yaml
-from rich.console import Console
-from rich.markdown import Markdown
 from tqdm.auto import tqdm
 
-from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
 from sb3_achgn.benchmarks.plots import error_per_step_plot, supervised_bar_chart
 from sb3_achgn.benchmarks.supervised_energy import hamiltonian_models, write_energy_report
 from sb3_achgn.benchmarks.supervised_results import (
@@ -418,10 +416,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     error_per_step_plot(per_step, systems, models, labels, output / "error_per_step.png")
     report = dict(command=command, machine=machine, settings=settings, systems=systems, models=models, rows=rows)
     report |= dict(overall=summary, per_step={f"{s}/{m}": per_step[s, m].tolist() for s in systems for m in models})
-    json_path, _ = write_report(output, "table", report, markdown)
-    console = Console()
-    console.print(Markdown(markdown))
-    console.print(f"Written to [bold]{json_path.parent}[/bold]")
+    publish(output, "table", report, markdown)
     return report
 
 
