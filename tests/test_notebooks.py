@@ -76,11 +76,14 @@ def check_quickstart(summary: dict[str, Any], cwd: Path) -> None:
 
 
 def check_world_models(summary: dict[str, Any], cwd: Path) -> None:
-    assert set(summary["test_mae"]) == {"achgn", "dnn"}
+    models = {"achgn", "achgn_paper", "dnn"}
+    assert set(summary["test_mae"]) == models
     assert all(mae > 0 for mae in summary["test_mae"].values())
     horizon, obs_dim = 32, 3  # the smoke budget's open-loop horizon; the pendulum's (cos, sin, velocity)
-    assert summary["prediction_shapes"] == {"achgn": [horizon + 1, obs_dim], "dnn": [horizon + 1, obs_dim]}
-    assert -1.0 <= summary["energy_correlation"] <= 1.0
+    assert summary["prediction_shapes"] == {name: [horizon + 1, obs_dim] for name in models}
+    assert all(-1.0 <= rho <= 1.0 for rho in summary["energy_correlation"].values())
+    # The default's action force vanishes at zero action; the paper's form is free to learn gravity there.
+    assert summary["zero_action_force"]["achgn"] == 0.0 < summary["zero_action_force"]["achgn_paper"]
     for name in summary["files"]:
         check_image(cwd / name)
 
