@@ -160,6 +160,10 @@ def test_model_groups_and_paper_numbers():
         assert mean == pytest.approx(results.PAPER_OVERALL[model], abs=6e-4)
         assert results.paper_overall(model, list(results.PAPER_TABLE2)) == results.PAPER_OVERALL[model]
     assert results.paper_overall("achgn_all", ["pendulum"]) is None
+    # The paper's own forms carry its numbers; our defaults' rows too, under the paper's model names.
+    assert results.paper_mae("cartpole", "achgn_paper") == results.PAPER_TABLE2["cartpole"]["achgn"] == 0.100
+    assert results.paper_overall("achgn_star_paper", list(results.PAPER_TABLE2)) == results.PAPER_OVERALL["achgn_star"]
+    assert results.paper_mae("cartpole", "dnn_residual") is None
 
 
 def test_every_preset_field_is_a_flag_with_help():

@@ -37,11 +37,11 @@ from sb3_achgn.benchmarks.plots import error_per_step_plot, supervised_bar_chart
 from sb3_achgn.benchmarks.supervised_energy import hamiltonian_models, write_energy_report
 from sb3_achgn.benchmarks.supervised_results import (
     LABELS,
-    PAPER_TABLE2,
     append_result,
     fmt,
     markdown_report,
     overall,
+    paper_mae,
     read_results,
 )
 from sb3_achgn.data import TEST_WINDOW_STEPS, TrajectoryDataset, Windows, generate_trajectories, sample_initial_states
@@ -255,7 +255,7 @@ def train_and_evaluate(
         steps, best_step, best_val, status = None, None, None, "diverged"
     seconds = time.perf_counter() - start
     test = evaluate(model, data.test)
-    paper = PAPER_TABLE2.get(system, {}).get(name)
+    paper = paper_mae(system, name)
     row = dict(system=system, model=name, mae=test.mae, ci95=test.ci95, n_windows=test.n_windows)
     row |= dict(train_seconds=seconds, steps=steps, best_step=best_step, nonfinite_steps=trainer.nonfinite_steps)
     row |= dict(paper_mae=paper, best_val_mae=best_val, status=status)

@@ -51,11 +51,20 @@ RESULT_FIELDS = (
 _INTS, _STRINGS = {"n_windows", "steps", "best_step", "nonfinite_steps"}, {"system", "model", "status"}
 
 
+PAPER_FORMS = {"achgn_paper": "achgn", "achgn_star_paper": "achgn_star"}
+"""Our names of the paper's own AC-HGN and AC-HGN* (eq. 3's action embedding, absolute decoding) -> its names."""
+
+
+def paper_mae(system: str, model: str) -> float | None:
+    """The published test MAE of ``model`` (or of the paper's model it is the faithful form of) on ``system``."""
+    return PAPER_TABLE2.get(system, {}).get(PAPER_FORMS.get(model, model))
+
+
 def paper_overall(model: str, systems: list[str]) -> float | None:
     """The published overall MAE where our systems are the seven, else the mean of Table 2 over our systems."""
     if set(systems) == set(SYSTEMS):
-        return PAPER_OVERALL.get(model)
-    values = [PAPER_TABLE2.get(system, {}).get(model) for system in systems]
+        return PAPER_OVERALL.get(PAPER_FORMS.get(model, model))
+    values = [paper_mae(system, model) for system in systems]
     return None if None in values else statistics.fmean(values)
 
 
@@ -74,6 +83,7 @@ def read_results(output: Path) -> tuple[dict[tuple[str, str], dict[str, Any]], d
         with (output / "results.csv").open(newline="") as file:
             for raw in csv.DictReader(file):
                 row = {key: _parse(key, raw[key]) for key in RESULT_FIELDS}
+                row["paper_mae"] = paper_mae(row["system"], row["model"])  # a lookup, current with the table
                 rows[row["system"], row["model"]] = row
     if (output / "per_step.csv").exists():
         steps: dict[tuple[str, str], dict[int, float]] = {}
