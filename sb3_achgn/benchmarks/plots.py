@@ -118,7 +118,7 @@ def energy_correlation_plot(
             linewidth=0.8,
             capsize=2,
         )
-        axis.set_title(f"{label} on {result.system}: Spearman $\\rho$ = {result.rho:+.2f}", fontsize=9)
+        axis.set_title(f"{label} on {result.system}\nSpearman $\\rho$ = {result.rho:+.2f}", fontsize=9)
         axis.set_xlabel("true energy E (J)")
         axis.set_ylabel("learned H (mean, std)")
     for axis in axes.flat[len(results) :]:
