@@ -263,8 +263,9 @@ def test_system_energy_equals_the_env_energy(system):
 
 
 def test_system_energy_matches_closed_forms():
-    """environments.md: pendulum E = v^2 / 2 + 9.8 cos q; cartpole T = v' M v / 2 with M = [[1.1, c/20], [., 1/30]],
-    V = 0.49 cos theta; acrobot V = 1.47 c(q1) + 0.49 c(q1 + q2). No constant offset: every pivot is at height 0."""
+    """Closed forms (as in tests/test_physics.py): pendulum E = v^2 / 2 + 9.8 cos q; cartpole T = v' M v / 2 with
+    M = [[1.1, c/20], [., 1/30]], V = 0.49 cos theta; acrobot V = 1.47 c(q1) + 0.49 c(q1 + q2). No constant
+    offset: every pivot is at height 0."""
     rng = np.random.default_rng(0)
     q, v = rng.uniform(-np.pi, np.pi, (20, 1)), rng.normal(0, 3, (20, 1))
     np.testing.assert_allclose(system_energy("pendulum", q, v), 0.5 * v[:, 0] ** 2 + 9.8 * np.cos(q[:, 0]), atol=1e-12)
