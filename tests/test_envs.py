@@ -12,7 +12,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import sb3_achgn
 from sb3_achgn.envs import SYSTEMS, UnknownEnvironmentError, get_physics_spec, make, resolve_env_id
 
-# environments.md, "Per system": (obs dim, action dim, action scale, actuated coordinates, dt)
+# docs/environments.md, "Per system": (obs dim, action dim, action scale, actuated coordinates, dt)
 TABLE = {
     "pendulum": (3, 1, (2.0,), (0,), 0.02),
     "reacher": (6, 2, (0.1, 0.1), (0, 1), 0.02),

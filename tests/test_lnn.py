@@ -1,6 +1,6 @@
 """The LNN baseline: with the true M(q) and V(q) it is MuJoCo's physics; with networks it learns and rebuilds.
 
-The closed forms are written out by hand from ``shared/spec/environments.md`` ("Closed forms, for tests"),
+The closed forms are written out by hand from ``docs/environments.md`` ("Closed forms, for tests"),
 as torch functions of batched ``q (..., n)``, the same ones tests/test_physics.py checks against MuJoCo.
 """
 

@@ -1,4 +1,4 @@
-"""The seven systems against the analytic answers of ``shared/spec/environments.md``.
+"""The seven systems against the analytic answers of ``docs/environments.md``.
 
 Every closed form, observation layout and actuator table below is written out by hand from the spec
 ("Closed forms, for tests", "Per system", "Reward"), not taken from the package, so a test fails when

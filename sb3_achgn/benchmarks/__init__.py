@@ -1,1 +1,1 @@
-"""Benchmarks: programs that print tables and draw plots (``shared/spec/benchmarks.md``); not tests."""
+"""Benchmarks: programs that print tables and draw plots (``docs/benchmarks.md``); not tests."""

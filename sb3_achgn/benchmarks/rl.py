@@ -1,6 +1,6 @@
 """``python -m sb3_achgn.benchmarks.rl``: plain SAC against ACHGNDyna with each world model (paper Figure 4, Table 4).
 
-What it measures (benchmarks.md, "Reinforcement-learning benchmark"): for every (system, algorithm, seed), the
+What it measures (docs/benchmarks.md, "Reinforcement-learning benchmark"): for every (system, algorithm, seed), the
 deterministic evaluation return every ``--eval-freq`` steps, every training episode's return, and the wall-clock
 per environment step (training only: the evaluations' time is measured and subtracted). Every algorithm gets
 the same SAC settings, the same budget and the same seeds; ``sac`` is SB3's SAC, any other name is ACHGNDyna with
@@ -291,9 +291,9 @@ def final_return(eval_returns: np.ndarray, last: int = 3) -> float:
 
 
 def global_normalized_regret(episode_returns: np.ndarray, best_return: float) -> float:
-    """Sum over training episodes of (R* - R_i) / |R*| (benchmarks.md): episodes of return lost.
+    """Sum over training episodes of (R* - R_i) / |R*| (docs/benchmarks.md): episodes of return lost.
 
-    ``R*`` is the best final return among the compared algorithms on the system. benchmarks.md divides by ``R*``;
+    ``R*`` is the best final return among the compared algorithms on the system. docs/benchmarks.md divides by ``R*``;
     dividing by ``|R*|`` is the same for the seven systems (returns in [0, 1000]) and keeps the regret positive
     when returns are negative (Pendulum-v1, Reacher-v5).
     """

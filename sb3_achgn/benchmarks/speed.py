@@ -1,4 +1,4 @@
-"""``python -m sb3_achgn.benchmarks.speed``: speed figures of benchmarks.md, as ratios measured side by side.
+"""``python -m sb3_achgn.benchmarks.speed``: speed figures of docs/benchmarks.md, as ratios measured side by side.
 
 Section ``world_model``: training throughput (transitions per second through a 16-step unroll, forward, backward
 and an Adam step) of AC-HGN with the hand-written Hamiltonian gradient, against the same model and batch with

@@ -1,6 +1,6 @@
 """``python -m sb3_achgn.benchmarks.supervised``: open-loop test MAE of the world models (paper Table 2 / Table 3).
 
-What it measures (achgn.md, "Supervised protocol"): for every system and every model, the mean absolute error of
+What it measures (docs/achgn.md, "Supervised protocol"): for every system and every model, the mean absolute error of
 32-step open-loop predictions (from the first observation and the actions alone, raw observation units, all
 steps and observation dimensions) on windows of held-out test trajectories, with a 95% confidence interval over
 windows, beside the paper's published number. Every model of a system trains on the same data, for the same

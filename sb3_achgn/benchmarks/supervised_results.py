@@ -13,7 +13,7 @@ import numpy as np
 from sb3_achgn.envs import SYSTEMS
 from sb3_achgn.world_models import PAPER_MODELS, REGULARIZED_MODELS
 
-# Published test MAE, achgn.md (paper Table 2): system -> model -> MAE.
+# Published test MAE, docs/achgn.md (paper Table 2): system -> model -> MAE.
 PAPER_TABLE2: dict[str, dict[str, float]] = {
     system: dict(zip(PAPER_MODELS, values, strict=True))
     for system, values in {

@@ -19,7 +19,7 @@ GENERATOR_VERSION = 1
 """Bumped whenever the same seed would produce different arrays."""
 
 TEST_WINDOW_STEPS = 32
-"""The paper's test windows: predict 32 steps open loop from the first observation (achgn.md)."""
+"""The paper's test windows: predict 32 steps open loop from the first observation (docs/achgn.md)."""
 
 
 class Windows(NamedTuple):

@@ -37,7 +37,7 @@ def _camera_config(spec: PhysicsSpec) -> dict[str, Any]:
 
 
 class ControlSystemEnv(MujocoEnv, EzPickle):
-    """A swing-up task on one of the seven systems of the AC-HGN paper (``shared/spec/environments.md``).
+    """A swing-up task on one of the seven systems of the AC-HGN paper (``docs/environments.md``).
 
     Every system starts hanging down at rest and is rewarded, in [0, 1] per step, for standing
     upright and still (and, with a cart, centred). Episodes never terminate; registered through

@@ -1,6 +1,6 @@
 """The swing-up reward of the seven systems, batched, for numpy arrays and torch tensors.
 
-environments.md, "Reward": computed on the state after the step, in [0, 1], exactly 1 at the goal
+docs/environments.md, "Reward": computed on the state after the step, in [0, 1], exactly 1 at the goal
 (every link upright, at rest, the cart at x = 0). The environments' ``step`` calls this very function
 on the new observation, so the reward of imagined transitions equals the simulator's by construction.
 """

@@ -1,4 +1,4 @@
-"""Typed physics specifications of the seven control systems (``shared/spec/environments.md``).
+"""Typed physics specifications of the seven control systems (``docs/environments.md``).
 
 A :class:`PhysicsSpec` is what later code needs to know about a system without simulating it:
 its time step, which generalized coordinates the actions push and how hard, and the layout of the
@@ -90,7 +90,7 @@ class PhysicsSpec:
 
     @cached_property
     def coordinate_names(self) -> tuple[str, ...]:
-        """Names of the coordinates as in environments.md and the MJCF joints: x, theta1.. with a cart, else q1.."""
+        """Names of the coordinates as in docs/environments.md and the MJCF joints: x, theta1.. or q1.."""
         angle = "theta" if self.has_cart else "q"
         names, links = [], 0
         for kind in self.coordinates:

@@ -1,4 +1,4 @@
-"""DNN: the uninformed baseline, an MLP from (x_t, a_t) to x_{t+1} (Ramesh & Ravindran; achgn.md, "Baselines")."""
+"""DNN: the uninformed baseline, an MLP from (x_t, a_t) to x_{t+1} (Ramesh & Ravindran; docs/achgn.md, "Baselines")."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ class MLPDynamics(WorldModel):
     """x_{t+1} = f(x_t, a_t) in normalized units: the reference's 64-64 ReLU MLP (Ramesh & Ravindran).
 
     ``dnn`` predicts the next observation directly, as the paper's baseline does; ``dnn_residual`` predicts
-    x_{t+1} = x_t + f(x_t, a_t), the "fair improvement" achgn.md allows. Both are trained like every model
+    x_{t+1} = x_t + f(x_t, a_t), the "fair improvement" docs/achgn.md allows. Both are trained like every model
     here, open loop over the window with backpropagation through time, with an L1 loss in normalized units
     (the reference trained one step ahead with L1).
 

@@ -39,7 +39,7 @@ def _sigmoid_derivative(z: th.Tensor) -> th.Tensor:
 
 
 # name -> (activation, its derivative). Smooth activations only: training uses second derivatives of H,
-# which vanish almost everywhere for ReLU (achgn.md, "The model").
+# which vanish almost everywhere for ReLU (docs/achgn.md, "The model").
 ACTIVATIONS: dict[str, tuple[Callable[[th.Tensor], th.Tensor], Callable[[th.Tensor], th.Tensor]]] = {
     "softplus": (F.softplus, _softplus_derivative),
     "tanh": (th.tanh, _tanh_derivative),

@@ -1,4 +1,4 @@
-"""The Hamiltonian family: AC-HGN (and AC-HGN*, its regularized variants), HGN and INP-HGN (achgn.md).
+"""The Hamiltonian family: AC-HGN (and AC-HGN*, its regularized variants), HGN and INP-HGN (docs/achgn.md).
 
 One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names its configurations:
 

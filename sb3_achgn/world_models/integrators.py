@@ -1,7 +1,7 @@
 """Integrators of Hamiltonian latent dynamics, as pure functions of the vector field.
 
 ``gradient(q, p) -> (dH/dq, dH/dp)`` is all they know of H: no integrator assumes dq/dt = p, and none
-keeps state. AC-HGN (achgn.md, eq. 3) uses explicit Euler with the action embedding added to the momenta,
+keeps state. AC-HGN (docs/achgn.md, eq. 3) uses explicit Euler with the action embedding added to the momenta,
 without a dt factor:  q' = q + dt dH/dp,  p' = p - dt dH/dq + force.  Leapfrog is offered as an option.
 """
 

@@ -1,4 +1,4 @@
-"""The LNN baseline: a Deep Lagrangian Network in the system's generalized coordinates (achgn.md, "Baselines")."""
+"""The LNN baseline: a Deep Lagrangian Network in the system's generalized coordinates (docs/achgn.md, "Baselines")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-<!-- Shared by the seven systems: no friction, damping, contacts or limits (environments.md, "Conventions").
+<!-- Shared by the seven systems: no friction, damping, contacts or limits (docs/environments.md, "Conventions").
      Included with <include file="common.xml"/> from each system's model. -->
 <mujoco>
   <compiler angle="radian" inertiafromgeom="false"/>

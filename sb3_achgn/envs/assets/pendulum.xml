@@ -1,4 +1,4 @@
-<!-- Pendulum: a point mass m = 1 at distance 1 from the pivot; q = 0 is upright (environments.md). -->
+<!-- Pendulum: a point mass m = 1 at distance 1 from the pivot; q = 0 is upright (docs/environments.md). -->
 <mujoco model="pendulum">
   <include file="common.xml"/>
   <option timestep="0.02" integrator="RK4" gravity="0 0 -9.8">
