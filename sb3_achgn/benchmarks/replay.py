@@ -23,7 +23,6 @@ Outputs in ``--output``: ``<env>-sac<steps>-starts<learning_starts>-seed<seed>.n
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 import torch as th
 from matplotlib import colormaps
 from stable_baselines3 import SAC
@@ -49,11 +49,11 @@ from sb3_achgn.world_models import (
     TrainingDivergedError,
     WorldModel,
     WorldModelTrainer,
-    evaluate,
     make_world_model,
     predict,
     save_world_model,
 )
+from sb3_achgn.world_models.evaluation import mean_ci95, score
 
 DECODINGS = ("absolute", "delta")
 MODELS = "achgn,achgn_paper,dnn_residual"
@@ -139,13 +139,6 @@ def load_or_collect(
     return dataset, {**info, "path": data_path.name, "reused": False}
 
 
-def _mean_ci(values: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its normal 95% confidence interval (inf where any value is not finite)."""
-    if not np.all(np.isfinite(values)):
-        return float("inf"), float("inf")
-    return float(values.mean()), float(1.96 * values.std(ddof=1) / np.sqrt(len(values)))
-
-
 @th.no_grad()
 def reconstruction_errors(model: WorldModel, windows: Windows) -> np.ndarray:
     """``(W,)`` MAE of d(e(x)) against x over every observation of each window, in raw units."""
@@ -161,15 +154,16 @@ def reconstruction_errors(model: WorldModel, windows: Windows) -> np.ndarray:
 def decoding_rows(model: WorldModel, test: Windows) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
     """One row per decoding of the trained ``model`` on the test windows, and its MAE per predicted step."""
     trained_decoding = model.decoding
-    reconstruction, reconstruction_ci = _mean_ci(reconstruction_errors(model, test))
+    reconstruction, reconstruction_ci = mean_ci95(reconstruction_errors(model, test))
     rows, per_step = [], {}
     try:
         for decoding in DECODINGS:
             model.decoding = decoding
-            result = evaluate(model, test)
+            predictions = predict(model, test)
+            result = score(predictions, test)
             # (W, T + 1, obs_dim) -> the error of the first predicted step per window (W,)
-            first = np.abs(predict(model, test)[:, 1] - test.observations[:, 1]).mean(-1)
-            one_step, one_step_ci = _mean_ci(first)
+            first = np.abs(predictions[:, 1] - test.observations[:, 1]).mean(-1)
+            one_step, one_step_ci = mean_ci95(first)
             rows.append(
                 dict(
                     decoding=decoding,
@@ -255,10 +249,7 @@ def error_plot(per_step: dict[tuple[str, str, str], np.ndarray], path: Path) -> 
 
 
 def write_csv(path: Path, lines: list[dict[str, Any]]) -> Path:
-    with path.open("w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=list(lines[0]))
-        writer.writeheader()
-        writer.writerows({key: "" if value is None else value for key, value in line.items()} for line in lines)
+    pd.DataFrame(lines).to_csv(path, index=False)
     return path
 
 

@@ -132,17 +132,12 @@ def system_energy(system: str, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray
             f"{spec.name} states must be qpos and qvel of one shape (..., {spec.n}); got {qpos.shape} and {qvel.shape}"
         )
     env = ControlSystemEnv(spec.name)
-    model, data = env.model, env.data
     # (..., n) -> (N, n) and back to (...)
     flat_qpos, flat_qvel = qpos.reshape(-1, spec.n), qvel.reshape(-1, spec.n)
     energy = np.empty(len(flat_qpos))
     for i in range(len(flat_qpos)):
-        data.qpos[:], data.qvel[:] = flat_qpos[i], flat_qvel[i]
-        # Positions and the mass matrix are all that mj_energyPos and mj_energyVel read.
-        mujoco.mj_fwdPosition(model, data)
-        mujoco.mj_energyPos(model, data)
-        mujoco.mj_energyVel(model, data)
-        energy[i] = data.energy[0] + data.energy[1]
+        env.set_state(flat_qpos[i], flat_qvel[i])
+        energy[i] = sum(env.energy())
     env.close()
     return energy.reshape(qpos.shape[:-1])
 

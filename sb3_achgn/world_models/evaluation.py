@@ -45,17 +45,29 @@ def predict(model: WorldModel, windows: Windows, batch_size: int = 1024) -> np.n
     return np.concatenate(outputs)
 
 
-def evaluate(model: WorldModel, windows: Windows, batch_size: int = 1024) -> EvalResult:
-    """Open-loop MAE of ``model`` on ``windows`` (the paper's Table 2 metric); step 0 (the encoded start) excluded."""
+def mean_ci95(values: np.ndarray) -> tuple[float, float]:
+    """The mean of ``values`` (N,) and the half-width of its normal 95% confidence interval, 1.96 standard errors
+    (both inf where a value is not finite)."""
+    if not np.all(np.isfinite(values)):
+        return float("inf"), float("inf")
+    return float(values.mean()), float(1.96 * values.std(ddof=1) / np.sqrt(len(values)))
+
+
+def score(predictions: np.ndarray, windows: Windows) -> EvalResult:
+    """The open-loop MAE of ``predictions`` (W, T + 1, obs_dim) against ``windows``; step 0 excluded."""
     if len(windows) < 2:
         raise ValueError("evaluate needs at least two windows for a confidence interval")
-    predictions = predict(model, windows, batch_size)
     # (W, T + 1, obs_dim) -> errors of the predicted steps (W, T, obs_dim)
     errors = np.abs(predictions[:, 1:] - windows.observations[:, 1:])
     if not np.all(np.isfinite(errors)):
         # A model that diverges within a window has an unbounded error there.
         errors = np.where(np.isfinite(errors), errors, np.inf)
-    per_window = errors.mean(axis=(1, 2))
-    mae = float(per_window.mean())
-    sem = float(per_window.std(ddof=1) / np.sqrt(len(per_window))) if np.isfinite(mae) else float("inf")
-    return EvalResult(mae, 1.96 * sem, errors.mean(axis=(0, 2)), len(per_window))
+    mae, ci95 = mean_ci95(errors.mean(axis=(1, 2)))
+    return EvalResult(mae, ci95, errors.mean(axis=(0, 2)), len(windows))
+
+
+def evaluate(model: WorldModel, windows: Windows, batch_size: int = 1024) -> EvalResult:
+    """Open-loop MAE of ``model`` on ``windows`` (the paper's Table 2 metric); step 0 (the encoded start) excluded."""
+    if len(windows) < 2:
+        raise ValueError("evaluate needs at least two windows for a confidence interval")
+    return score(predict(model, windows, batch_size), windows)
