@@ -290,3 +290,11 @@ def test_whole_range_energy_is_conserved_without_actions():
         energy = system_energy(system, *spec.obs_to_generalized(dataset.observations))
         np.testing.assert_allclose(energy[:, 0], system_energy(system, *states), rtol=0, atol=1e-12)
         assert np.abs(energy - energy[:, :1]).max() < 1e-3 * np.ptp(energy[:, 0])
+
+
+def test_initial_states_by_name_are_the_sampled_ones():
+    named = generate_trajectories("cartpole", 3, 10, seed=4, initial_states="whole_range")
+    given = generate_trajectories("cartpole", 3, 10, seed=4, initial_states=sample_initial_states("cartpole", 3, 4))
+    np.testing.assert_array_equal(named.observations, given.observations)
+    paper = generate_trajectories("cartpole", 3, 10, seed=4, initial_states="paper")
+    np.testing.assert_array_equal(paper.observations, generate_trajectories("cartpole", 3, 10, seed=4).observations)

@@ -203,5 +203,5 @@ def test_whole_range_data_swing_and_paper_data_rest():
     # cos q of the first observation: about -1 at rest below the pivot; spread over [-1, 1] on the whole range
     assert np.all(paper.test.observations[:, 0, 0] < -0.99)
     assert whole.test.observations[:, 0, 0].min() < 0 < whole.test.observations[:, 0, 0].max()
-    with pytest.raises(ValueError, match="initial_states must be one of"):
+    with pytest.raises(ValueError, match="distribution must be one of"):
         supervised.make_data("pendulum", supervised.SmokePreset(initial_states="everywhere"))

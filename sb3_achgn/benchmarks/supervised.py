@@ -44,8 +44,7 @@ from sb3_achgn.benchmarks.supervised_results import (
     paper_mae,
     read_results,
 )
-from sb3_achgn.data import TEST_WINDOW_STEPS, TrajectoryDataset, Windows, generate_trajectories, sample_initial_states
-from sb3_achgn.data.generate import INITIAL_STATE_DISTRIBUTIONS
+from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
 from sb3_achgn.data.preview import default_output, parse_systems
 from sb3_achgn.envs.systems import find_system
 from sb3_achgn.world_models import (
@@ -193,20 +192,11 @@ def read_world_model_kwargs(path: Path) -> dict[tuple[str, str], dict[str, Any]]
     return found
 
 
-def _trajectories(system: str, n: int, length: int, seed: int, initial_states: str) -> TrajectoryDataset:
-    if initial_states not in INITIAL_STATE_DISTRIBUTIONS:
-        valid = ", ".join(INITIAL_STATE_DISTRIBUTIONS)
-        raise ValueError(f"initial_states must be one of {valid}, got {initial_states!r}")
-    if initial_states == "paper":
-        return generate_trajectories(system, n, length, seed)
-    return generate_trajectories(system, n, length, seed, initial_states=sample_initial_states(system, n, seed))
-
-
 def diagnostic_states(system: str, preset: CpuPreset, n: int = 4000) -> np.ndarray:
     """``(n, obs_dim)`` observations of held-out trajectories of the test distribution, for the force diagnostic."""
     trajectories = max(1, min(preset.test_trajectories, -(-n // preset.test_length)))
     seed = preset.seed + TEST_SEED_OFFSET
-    data = _trajectories(system, trajectories, preset.test_length, seed, preset.initial_states)
+    data = generate_trajectories(system, trajectories, preset.test_length, seed, initial_states=preset.initial_states)
     observations = data.observations.reshape(-1, data.observations.shape[-1])
     chosen = np.random.default_rng(preset.seed).choice(len(observations), min(n, len(observations)), replace=False)
     return observations[np.sort(chosen)]
@@ -214,10 +204,13 @@ def diagnostic_states(system: str, preset: CpuPreset, n: int = 4000) -> np.ndarr
 
 def make_data(system: str, preset: CpuPreset) -> SystemData:
     """Generate one system's training, validation and test windows (once, for every model)."""
-    dataset = _trajectories(system, preset.train_trajectories, preset.length, preset.seed, preset.initial_states)
+    dataset = generate_trajectories(
+        system, preset.train_trajectories, preset.length, preset.seed, initial_states=preset.initial_states
+    )
     train, val = dataset.split(preset.val_fraction, preset.seed)
-    held_out = _trajectories(
-        system, preset.test_trajectories, preset.test_length, preset.seed + TEST_SEED_OFFSET, preset.initial_states
+    seed = preset.seed + TEST_SEED_OFFSET
+    held_out = generate_trajectories(
+        system, preset.test_trajectories, preset.test_length, seed, initial_states=preset.initial_states
     )
     return SystemData(
         train.windows(preset.window_steps, preset.window_stride),

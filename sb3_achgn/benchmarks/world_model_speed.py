@@ -9,13 +9,14 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch as th
 
-from sb3_achgn.data import Windows, generate_trajectories, sample_initial_states
-from sb3_achgn.world_models import WorldModelEnsemble, WorldModelTrainer, evaluate, make_world_model, predict
+from sb3_achgn.data import generate_trajectories
+from sb3_achgn.world_models import WorldModelEnsemble, WorldModelTrainer, make_world_model, predict
+from sb3_achgn.world_models.evaluation import mean_ci95, score, step_errors
 
 TrainStep = Callable[[], th.Tensor]
+WHOLE = "whole_range"  # the accuracy comparison's initial states (sb3_achgn.data.sample_initial_states)
 
 
 def _setup(mode: str, system: str, width: int, batch: int, steps: int, seed: int) -> tuple[Any, th.Tensor, th.Tensor]:
@@ -228,16 +229,6 @@ def ensemble_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _whole_range(system: str, n: int, length: int, seed: int) -> Any:
-    return generate_trajectories(system, n, length, seed, initial_states=sample_initial_states(system, n, seed))
-
-
-def _window_errors(model: Any, windows: Windows) -> np.ndarray:
-    """Each window's open-loop MAE ``(W,)`` over steps 1..T, as :func:`evaluate` averages them."""
-    # (W, T + 1, obs_dim) -> (W,)
-    return np.abs(predict(model, windows)[:, 1:] - windows.observations[:, 1:]).mean(axis=(1, 2))
-
-
 def bench_ensemble_accuracy(
     members: tuple[str, ...] = ("achgn", "dnn_residual"),
     system: str = "pendulum",
@@ -261,9 +252,9 @@ def bench_ensemble_accuracy(
     ``gradient_steps``, ``batch`` windows per member and seed; both keep their best state by validation MAE
     (trajectories from seed + 1), and the ensemble chooses its elites there. Test trajectories come from seed + 2.
     """
-    train = _whole_range(system, n_trajectories, length, seed).windows(steps, stride)
-    val = _whole_range(system, n_val_trajectories, length, seed + 1).test_windows()
-    test = _whole_range(system, n_test_trajectories, length, seed + 2).test_windows()
+    train = generate_trajectories(system, n_trajectories, length, seed, initial_states=WHOLE).windows(steps, stride)
+    val = generate_trajectories(system, n_val_trajectories, length, seed + 1, initial_states=WHOLE).test_windows()
+    test = generate_trajectories(system, n_test_trajectories, length, seed + 2, initial_states=WHOLE).test_windows()
     settings = {"gradient_steps": gradient_steps, "batch_size": batch, "seed": seed, "device": device}
     rows = []
     for name in members:
@@ -274,17 +265,19 @@ def bench_ensemble_accuracy(
             label: WorldModelTrainer(model, progress_bar=False, **settings).fit(train, val)
             for label, model in (("single", single), ("ensemble", ensemble))
         }
-        results = {"single": evaluate(single, test), "ensemble": evaluate(ensemble, test)}
-        # paired over the same test windows: the ensemble's MAE minus the single model's, with its 95% CI
-        difference = _window_errors(ensemble, test) - _window_errors(single, test)
+        predictions = {"single": predict(single, test), "ensemble": predict(ensemble, test)}
+        results = {label: score(values, test) for label, values in predictions.items()}
+        # paired over the same test windows: the ensemble's per-window MAE minus the single model's, (W,)
+        errors = {label: step_errors(values, test).mean(axis=(1, 2)) for label, values in predictions.items()}
+        difference, difference_ci95 = mean_ci95(errors["ensemble"] - errors["single"])
         member_mae = ensemble.member_errors(test)
         rows.append(
             {
                 "member": name,
                 "test_mae": {label: result.mae for label, result in results.items()},
                 "test_ci95": {label: result.ci95 for label, result in results.items()},
-                "difference": float(difference.mean()),
-                "difference_ci95": float(1.96 * difference.std(ddof=1) / np.sqrt(len(difference))),
+                "difference": difference,
+                "difference_ci95": difference_ci95,
                 "member_test_mae": member_mae.tolist(),
                 "elites": ensemble.elite_indices.tolist(),
                 "best_step": {label: fit.best_step for label, fit in fits.items()},

@@ -162,7 +162,7 @@ def generate_trajectories(
     n_threads: int | None = None,
     chunk_size: int = 128,
     progress: bool = False,
-    initial_states: InitialStates | None = None,
+    initial_states: InitialStates | str | None = None,
 ) -> TrajectoryDataset:
     """Simulate ``n_trajectories`` trajectories of ``length`` steps with ``mujoco.rollout``.
 
@@ -175,8 +175,9 @@ def generate_trajectories(
     :param chunk_size: trajectories simulated per call, which bounds the memory of MuJoCo's state output.
     :param progress: show a progress bar over chunks.
     :param initial_states: ``(qpos (N, nq), qvel (N, nv))`` to start from instead of the environment's resets,
-        e.g. ``sample_initial_states(system, N, seed)``. The dataset's metadata does not record them: keep
-        the arguments that drew them to reproduce it.
+        e.g. ``sample_initial_states(system, N, seed)``, or the name of one of :data:`INITIAL_STATE_DISTRIBUTIONS`
+        (drawn by :func:`sample_initial_states` with ``seed``; ``"paper"`` is the same as None). The dataset's
+        metadata does not record them: keep the arguments that drew them to reproduce it.
     """
     spec = get_physics_spec(system)
     if n_trajectories < 1 or length < 1:
@@ -185,6 +186,8 @@ def generate_trajectories(
     actions = _checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
     env = ControlSystemEnv(spec.name)
     model = env.model
+    if isinstance(initial_states, str):
+        initial_states = sample_initial_states(spec.name, n_trajectories, seed, initial_states)
     if initial_states is None:
         qpos, qvel = reset_states(env, n_trajectories, seed)
     else:

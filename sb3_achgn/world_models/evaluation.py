@@ -53,15 +53,18 @@ def mean_ci95(values: np.ndarray) -> tuple[float, float]:
     return float(values.mean()), float(1.96 * values.std(ddof=1) / np.sqrt(len(values)))
 
 
+def step_errors(predictions: np.ndarray, windows: Windows) -> np.ndarray:
+    """Absolute errors ``(W, T, obs_dim)`` of the predicted steps 1..T; inf where a prediction is not finite."""
+    errors = np.abs(predictions[:, 1:] - windows.observations[:, 1:])
+    # A model that diverges within a window has an unbounded error there.
+    return np.where(np.isfinite(errors), errors, np.inf)
+
+
 def score(predictions: np.ndarray, windows: Windows) -> EvalResult:
     """The open-loop MAE of ``predictions`` (W, T + 1, obs_dim) against ``windows``; step 0 excluded."""
     if len(windows) < 2:
         raise ValueError("evaluate needs at least two windows for a confidence interval")
-    # (W, T + 1, obs_dim) -> errors of the predicted steps (W, T, obs_dim)
-    errors = np.abs(predictions[:, 1:] - windows.observations[:, 1:])
-    if not np.all(np.isfinite(errors)):
-        # A model that diverges within a window has an unbounded error there.
-        errors = np.where(np.isfinite(errors), errors, np.inf)
+    errors = step_errors(predictions, windows)  # (W, T, obs_dim)
     mae, ci95 = mean_ci95(errors.mean(axis=(1, 2)))
     return EvalResult(mae, ci95, errors.mean(axis=(0, 2)), len(windows))
 
