@@ -13,14 +13,15 @@ from sb3_achgn.world_models import UnsupportedSpaceError
 
 TINY_NETS = {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 4}
 FAST = dict(
-    learning_starts=50, batch_size=64, model_learning_starts=100, model_train_freq=100, model_gradient_steps=5,
-    model_batch_size=16, model_window=8, rollout_batch_size=16, rollout_horizon=2, seed=0,
+    learning_starts=50, batch_size=64, gradient_steps=1, model_learning_starts=100, model_train_freq=100,
+    model_gradient_steps=30, model_eval_every=10, model_batch_size=16, model_window=4, branches_per_step=1,
+    rollout_freq=50, rollout_horizon=2, imagined_buffer_steps=200, ensemble_size=1, n_elites=1, seed=0,
     policy_kwargs={"net_arch": [32, 32]},
 )  # fmt: skip
 
 
 def agent(env="pendulum", world_model="achgn", **kwargs) -> ACHGNDyna:
-    world_model_kwargs = {} if world_model in ("dnn", "lnn") else TINY_NETS
+    world_model_kwargs = {} if world_model in ("dnn", "dnn_residual", "lnn") else TINY_NETS
     settings = {**FAST, **kwargs}
     return ACHGNDyna("MlpPolicy", env, world_model=world_model, world_model_kwargs=world_model_kwargs, **settings)
 
@@ -31,7 +32,13 @@ def parameters(module: th.nn.Module) -> list[th.Tensor]:
 
 @pytest.mark.parametrize(
     ("env", "reward_source", "termination_source"),
-    [("pendulum", "env", "never"), ("Pendulum-v1", "learned", "never"), ("InvertedPendulum-v5", "learned", "learned")],
+    [
+        ("pendulum", "env", "never"),
+        ("Pendulum-v1", "closed_form", "closed_form"),
+        ("InvertedPendulum-v5", "closed_form", "closed_form"),
+        ("Swimmer-v5", "learned", "never"),
+        ("Hopper-v5", "learned", "closed_form"),
+    ],
 )
 def test_learns_on_our_systems_and_gymnasium_tasks(env, reward_source, termination_source):
     model = agent(env)
@@ -40,9 +47,9 @@ def test_learns_on_our_systems_and_gymnasium_tasks(env, reward_source, terminati
     assert model.reward_source == reward_source and model.termination_source == termination_source
     assert model.imagined_buffer.size() > 0
     assert any(not th.equal(a, b) for a, b in zip(before, model.world_model.parameters(), strict=True))
-    logged = model.logger.name_to_value
-    assert {"world_model/replay_mae", "dyna/imagined_transitions", "dyna/dropped_fraction"} <= set(logged)
-    assert 0.0 <= logged["dyna/dropped_fraction"] <= 1.0
+    refit = model.last_refit
+    assert refit.best_val_mae <= refit.initial_val_mae and refit.n_holdout >= 2  # held-out, early-stopped refits
+    assert 0.0 <= model.last_imagination["dropped_fraction"] <= 1.0
 
 
 @pytest.mark.parametrize("world_model", ["achgn", "achgn_star", "hgn", "inp_hgn", "dnn", "lnn", "achgn_all"])
@@ -73,19 +80,17 @@ def test_imagined_rewards_are_the_systems_reward():
 
 
 def test_imagination_decodes_changes_since_the_branch():
-    """With delta decoding an imagined next observation is x + d(step(s, a)) - d(s), s the encoded real x."""
-    model = agent("pendulum", rollout_horizon=1)
+    """With delta decoding an imagined next observation is x + d(step(s, a)) - d(s), s the encoded x itself."""
+    model = agent("pendulum", rollout_horizon=3)
     model.learn(200)
     assert model.world_model.decoding == "delta"
-    model.imagined_buffer.reset()
-    model._imagine()
-    n = model.imagined_buffer.size()
-    obs = th.as_tensor(model.imagined_buffer.observations[:n, 0]).float()
-    actions = th.as_tensor(model.imagined_buffer.actions[:n, 0]).float()
+    rollout = model.imagine(32)
+    assert len(rollout) > 32  # later steps branch on from imagined observations
     with th.no_grad():
-        latent = model.world_model.encode(obs[:, None])
-        change = model.world_model.decode(model.world_model.step(latent, actions)) - model.world_model.decode(latent)
-    np.testing.assert_allclose(model.imagined_buffer.next_observations[:n, 0], obs + change, rtol=1e-5, atol=1e-5)
+        latent = model.world_model.encode(rollout.observations[:, None])
+        after = model.world_model.decode(model.world_model.step(latent, rollout.actions))
+        change = after - model.world_model.decode(latent)
+    th.testing.assert_close(rollout.next_observations, rollout.observations + change, rtol=1e-5, atol=1e-5)
 
 
 def test_a_given_reward_function_is_used():
@@ -99,8 +104,9 @@ def test_a_given_reward_function_is_used():
 
 
 def test_learned_reward_head_fits_the_buffer():
-    model = agent("Pendulum-v1", model_gradient_steps=1)
+    model = agent("Swimmer-v5", model_gradient_steps=1)
     model.learn(150)
+    assert model.reward_source == "learned"
     batch = model.replay_buffer.sample(512)
     obs, act, nxt = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
 
@@ -110,7 +116,7 @@ def test_learned_reward_head_fits_the_buffer():
 
     start = error()
     for _ in range(300):
-        model._train_heads()
+        model._train_heads(1)
     assert error() < 0.3 * start
 
 
@@ -212,7 +218,7 @@ def test_logs_to_csv_and_tensorboard_with_a_progress_bar(env, tmp_path, capsys):
     model.learn(300, progress_bar=True)
     with (tmp_path / "progress.csv").open() as file:
         header = file.readline().strip().split(",")
-    assert {"world_model/replay_mae", "dyna/imagined_transitions", "dyna/horizon", "train/actor_loss"} <= set(header)
+    assert {"world_model/holdout_mae", "dyna/imagined_transitions", "dyna/horizon", "train/actor_loss"} <= set(header)
     assert list(tmp_path.glob("events.out.tfevents.*"))
-    assert model.reward_source == "learned"  # Gymnasium's tasks offer no batched reward function
+    assert model.reward_source == "closed_form"  # sb3_achgn.envs.task_functions ships theirs
     assert "300/300" in capsys.readouterr().out  # SB3's rich progress bar reached the end

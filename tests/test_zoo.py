@@ -33,7 +33,8 @@ ZOO_KEYS = {"n_timesteps", "policy"}
 # on windows short enough for the terminating MuJoCo tasks' random episodes.
 TINY = {
     "learning_starts": 32, "model_learning_starts": 32, "model_train_freq": 32, "model_gradient_steps": 1,
-    "model_batch_size": 4, "model_window": 2, "rollout_batch_size": 8,
+    "model_batch_size": 4, "model_window": 2, "branches_per_step": 1, "gradient_steps": 1, "ensemble_size": 2,
+    "n_elites": 2,
 }  # fmt: skip
 
 
@@ -55,7 +56,7 @@ def entry(algo: str, env_id: str) -> dict:
 
 
 def tiny(algo: str) -> dict:
-    return TINY if algo == "achgn_dyna" else {"learning_starts": TINY["learning_starts"]}
+    return TINY if algo == "achgn_dyna" else {"learning_starts": TINY["learning_starts"], "gradient_steps": 1}
 
 
 def zoo_flags(log_folder: Path, n: int = 48, seed: int = 3) -> list[str]:
@@ -110,13 +111,14 @@ def test_every_entry_builds_its_model_through_rl_zoo3_and_trains(algo, env_id, t
             assert getattr(model, key) == value, key
     if algo == "achgn_dyna":
         assert model.world_model_name == expected["world_model"]
-        built = model.world_model.config["kwargs"]
+        config = model.world_model.config["kwargs"]
+        built = config.get("member_kwargs", config)  # an ensemble's members carry the model's keywords
         assert {key: built[key] for key in expected["world_model_kwargs"]} == expected["world_model_kwargs"]
-        before = [p.detach().clone() for p in model.world_model.parameters()]
     manager.learn(model)
     assert model.num_timesteps == 40 and model._n_updates > 0
-    if algo == "achgn_dyna":
-        assert any(not th.equal(a, b) for a, b in zip(before, model.world_model.parameters(), strict=True))
+    if algo == "achgn_dyna":  # the world model was refit (held out, early-stopped) and imagination ran
+        assert model.last_refit.steps >= 1 and model.world_model_trainer.total_steps >= 1
+        assert model.last_imagination["imagined_transitions"] > 0
 
 
 # -- the command lines ---------------------------------------------------------------------------------------------

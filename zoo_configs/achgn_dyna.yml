@@ -11,7 +11,8 @@ default: &dyna
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   learning_starts: 1000
-  # -- the world model and the Dyna loop
+  gradient_steps: 10
+  # -- the world model: an ensemble of AC-HGNs, refit early-stopped on the newest replay windows
   world_model: 'achgn'
   world_model_kwargs:
     latent_dim: 8
@@ -21,15 +22,21 @@ default: &dyna
     geco_kwargs:
       alpha: 0.99
       nu: 0.1
+  ensemble_size: 7
+  n_elites: 5
   model_train_freq: 250
-  model_gradient_steps: 100
+  model_gradient_steps: 500
   model_batch_size: 64
-  model_window: 16
+  model_window: 4
   model_learning_starts: 1000
+  model_patience: 5
+  model_eval_every: 50
+  # -- imagination (MBPO): branches per environment step, one-step rollouts, 5 % real data in SAC's batches
+  rollout_freq: 250
+  branches_per_step: 100
   rollout_horizon: 1
-  rollout_batch_size: 400
-  model_buffer_size: 5
-  real_ratio: 0.5
+  imagined_buffer_steps: 1000
+  real_ratio: 0.05
 
 # The seven systems (1000-step episodes, returns in [0, 1000]), keyed by their registered ids.
 sb3_achgn/Pendulum-v0:

@@ -9,6 +9,7 @@ default: &sac
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   learning_starts: 1000
+  gradient_steps: 10
 
 # The seven systems (1000-step episodes, returns in [0, 1000]), keyed by their registered ids.
 sb3_achgn/Pendulum-v0:

@@ -95,7 +95,10 @@ PRESETS: dict[str, RLPreset] = {
     "smoke": RLPreset(
         systems=("pendulum",), algos=("sac", "achgn"), seeds=(0,), timesteps=400, eval_freq=200, eval_episodes=1,
         learning_starts=100, max_episode_steps=100,
-        dyna_kwargs={"model_train_freq": 100, "model_gradient_steps": 5, "rollout_batch_size": 32},
+        dyna_kwargs={
+            "model_train_freq": 100, "model_gradient_steps": 5, "branches_per_step": 4, "ensemble_size": 2,
+            "n_elites": 2,
+        },
     ),
     # This machine (2 cores): three of the seven systems, the algorithms the issue names, three seeds. The swing-up
     # pendulum learns nothing in 10k steps, so it gets 20k; reacher and cartpole get 10k (27 runs: about 1 h 40 min).
@@ -159,7 +162,11 @@ def run_one(
     env_kwargs = {} if preset.max_episode_steps is None else {"max_episode_steps": preset.max_episode_steps}
     env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
     eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs)
-    kwargs: dict[str, Any] = {"learning_starts": preset.learning_starts, **preset.sac_kwargs, "seed": seed}
+    # SAC's updates per step are the same for every algorithm (SB3's 1 unless the preset or a bracket says), so
+    # that ACHGNDyna's own default of 10 does not stand in for the model's contribution.
+    kwargs: dict[str, Any] = {
+        "learning_starts": preset.learning_starts, "gradient_steps": 1, **preset.sac_kwargs, "seed": seed
+    }  # fmt: skip
     if name == "sac":
         model = SAC("MlpPolicy", env, device="cpu", **kwargs, **extra)
     else:

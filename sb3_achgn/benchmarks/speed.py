@@ -16,13 +16,15 @@ Section ``data``: environment steps per second of the batched generator (``mujoc
 against a Python loop over ``env.step`` (an env from ``gymnasium.make``, as a user makes it), on the same
 system, seed and kind of actions, alternating the two in one process; medians over repeats.
 
-Section ``dyna`` (``dyna_speed``): ACHGNDyna's wall-clock per environment step against plain SAC's with the same
-settings, alternating rounds in one process, and the imagination throughput (imagined transitions per second).
+Section ``dyna`` (``dyna_speed``): ACHGNDyna's wall-clock per environment step against SB3's SAC at the same
+updates per step, one row per world model, alternating rounds in one process; and the wall-clock of one world-model
+refit (a fixed number of gradient steps) with the replay buffer filled to 1e4 and to 1e6 transitions, and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 from pathlib import Path
@@ -33,7 +35,7 @@ from rich.console import Console
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
-from sb3_achgn.benchmarks.dyna_speed import bench_dyna, dyna_markdown
+from sb3_achgn.benchmarks.dyna_speed import bench_refit_cost, bench_step_cost, dyna_markdown
 from sb3_achgn.benchmarks.world_model_speed import (
     bench_ensemble,
     bench_ensemble_accuracy,
@@ -138,9 +140,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--ens-val-trajectories", type=int, default=25, help="ensemble accuracy: validation ones")
     parser.add_argument("--ens-test-trajectories", type=int, default=50, help="ensemble accuracy: test ones")
     parser.add_argument("--ens-length", type=int, default=200, help="ensemble accuracy: steps per trajectory")
-    parser.add_argument("--dyna-system", default="pendulum", help="dyna section: the system")
-    parser.add_argument("--dyna-world-model", default="achgn", help="dyna section: ACHGNDyna's world model")
+    parser.add_argument("--dyna-system", default="Pendulum-v1", help="dyna section: the system or Gymnasium id")
+    parser.add_argument(
+        "--dyna-world-models", "--dyna-world-model", default="achgn", help="dyna section: world models, comma-separated"
+    )
+    parser.add_argument("--dyna-ensemble-size", type=int, default=7, help="dyna section: world-model members")
+    parser.add_argument("--dyna-gradient-steps", type=int, default=10, help="dyna section: updates per env step, both")
+    parser.add_argument("--dyna-branches-per-step", type=int, default=400, help="dyna section: imagined branches/step")
     parser.add_argument("--dyna-steps", type=int, default=500, help="dyna section: environment steps per round")
+    parser.add_argument("--dyna-learning-starts", type=int, default=500, help="dyna section: learning starts, both")
+    parser.add_argument(
+        "--dyna-kwargs", type=json.loads, default=None, help="dyna section: JSON dict of further ACHGNDyna keywords"
+    )
+    parser.add_argument(
+        "--dyna-refit-sizes", default="10000,1000000", help="dyna refit cost: replay-buffer sizes, comma-separated"
+    )
+    parser.add_argument("--dyna-refit-steps", type=int, default=500, help="dyna refit cost: gradient steps per refit")
+    parser.add_argument("--dyna-device", default="cpu", help="dyna section: torch device")
     parser.add_argument("--torch-threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--output", type=Path, default=None, help="folder for speed.json and speed.md")
     args = parser.parse_args(argv)
@@ -169,7 +185,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             )  # fmt: skip
             sections.append(ensemble_accuracy_markdown(report["ensemble"]["accuracy"]))
     if args.only in ("all", "dyna"):
-        report["dyna"] = bench_dyna(args.dyna_system, args.dyna_world_model, args.dyna_steps, args.repeats)
+        world_models = tuple(args.dyna_world_models.split(","))
+        # The step cost's early stopping (model_patience, model_gradient_steps as its cap) is not the refit cost's,
+        # which runs --dyna-refit-steps steps without it.
+        early_stopping = ("model_patience", "model_gradient_steps")
+        refit_kwargs = {key: value for key, value in (args.dyna_kwargs or {}).items() if key not in early_stopping}
+        report["dyna"] = {
+            "step_cost": bench_step_cost(
+                args.dyna_system, world_models, args.dyna_ensemble_size, args.dyna_gradient_steps,
+                args.dyna_branches_per_step, args.dyna_steps, args.repeats, args.dyna_learning_starts,
+                args.dyna_kwargs, device=args.dyna_device,
+            ),
+            "refit_cost": [
+                bench_refit_cost(
+                    args.dyna_system, name, [int(float(size)) for size in args.dyna_refit_sizes.split(",")],
+                    args.dyna_refit_steps, args.dyna_ensemble_size, args.repeats, dyna_kwargs=refit_kwargs,
+                    device=args.dyna_device,
+                )
+                for name in world_models
+            ],
+        }  # fmt: skip
         sections.append(dyna_markdown(report["dyna"]))
     if args.only in ("all", "data"):
         settings = {key: getattr(args, key) for key in ("batched_trajectories", "loop_trajectories", "length")}

@@ -1,7 +1,17 @@
-"""Model-based RL with SB3: ACHGNDyna, world-model windows from replay buffers, imagined transitions."""
+"""Model-based RL with SB3: ACHGNDyna, imagination through a world model, windows from replay buffers."""
 
-from sb3_achgn.dyna.dyna import ACHGNDyna, WorldModelMismatchError
-from sb3_achgn.dyna.imagination import MixedSampler
-from sb3_achgn.dyna.windows import sample_buffer_windows, valid_window_starts
+from sb3_achgn.dyna.dyna import ACHGNDyna, WorldModelMismatchError, horizon_at
+from sb3_achgn.dyna.imagination import ImaginedRollout, MixedSampler, ModelEnv
+from sb3_achgn.dyna.windows import sample_buffer_windows, sample_refit_windows, valid_window_starts
 
-__all__ = ["ACHGNDyna", "MixedSampler", "WorldModelMismatchError", "sample_buffer_windows", "valid_window_starts"]
+__all__ = [
+    "ACHGNDyna",
+    "ImaginedRollout",
+    "MixedSampler",
+    "ModelEnv",
+    "WorldModelMismatchError",
+    "horizon_at",
+    "sample_buffer_windows",
+    "sample_refit_windows",
+    "valid_window_starts",
+]

@@ -1,11 +1,12 @@
-"""ACHGNDyna: SB3's SAC with a world model trained on its replay buffer and imagined short rollouts (Dyna / MBPO)."""
+"""ACHGNDyna: SB3's SAC with a world model refit on its replay buffer and imagined short rollouts (Dyna / MBPO)."""
 
 from __future__ import annotations
 
 import io
+import math
 import pathlib
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -13,61 +14,143 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import MaybeCallback
 from torch.nn import functional as F
 
-from sb3_achgn.dyna.imagination import MixedSampler, RewardHead, TerminationHead, extend_buffer
-from sb3_achgn.dyna.windows import sample_buffer_windows
+from sb3_achgn.dyna.imagination import (
+    ImaginedRollout,
+    MixedSampler,
+    ModelEnv,
+    RewardHead,
+    TerminationHead,
+    TransitionFn,
+    extend_buffer,
+)
+from sb3_achgn.dyna.windows import sample_refit_windows
 from sb3_achgn.envs.registration import resolve_env_id
+from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
+from sb3_achgn.envs.task_functions import task_functions
 from sb3_achgn.world_models import (
+    RefitResult,
     TrainingDivergedError,
     WorldModel,
+    WorldModelEnsemble,
     WorldModelTrainer,
     check_spaces,
-    evaluate,
     make_world_model,
 )
 
-RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
-TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+SelfACHGNDyna = TypeVar("SelfACHGNDyna", bound="ACHGNDyna")
+HorizonSchedule = int | Sequence[int] | Callable[[float], int]
+"""An int; MBPO's ``[start, end, h_min, h_max]`` (h_min until ``start`` environment steps, then linear to h_max at
+``end``); or a function of the remaining progress (1 -> 0), as SB3's schedules are."""
 
 
 class WorldModelMismatchError(ValueError):
-    """An archive whose world model is not the one asked for."""
+    """An archive whose world model is not the one asked for, or an archive of another algorithm."""
+
+
+def horizon_at(schedule: HorizonSchedule, num_timesteps: int, progress_remaining: float) -> int:
+    """The rollout horizon a schedule gives now (see :data:`HorizonSchedule`)."""
+    if callable(schedule):
+        horizon = int(schedule(progress_remaining))
+    elif isinstance(schedule, int | np.integer):
+        horizon = int(schedule)
+    else:
+        start, end, h_min, h_max = schedule
+        fraction = min(max((num_timesteps - start) / max(end - start, 1), 0.0), 1.0)
+        horizon = int(h_min + fraction * (h_max - h_min))
+    if horizon < 1:
+        raise ValueError(f"the rollout-horizon schedule gave {horizon}; it must give at least 1")
+    return horizon
+
+
+def largest_horizon(schedule: HorizonSchedule) -> int:
+    """The longest horizon a schedule gives (a callable: over 101 points of the progress), to size the buffer."""
+    if callable(schedule):
+        return max(horizon_at(schedule, 0, progress) for progress in np.linspace(1.0, 0.0, 101))
+    if isinstance(schedule, int | np.integer):
+        return int(schedule)
+    return int(schedule[3])
+
+
+def check_horizon_schedule(schedule: Any) -> None:
+    """Refuse a horizon that is not an int >= 1, a ``[start, end, h_min, h_max]`` or a callable."""
+    if callable(schedule):
+        return
+    if isinstance(schedule, int | np.integer) and not isinstance(schedule, bool):
+        if schedule < 1:
+            raise ValueError(f"rollout_horizon must be at least 1, got {schedule}")
+        return
+    if isinstance(schedule, Sequence) and len(schedule) == 4 and all(isinstance(v, int | np.integer) for v in schedule):
+        start, end, h_min, h_max = schedule
+        if not (0 <= start <= end and 1 <= h_min <= h_max):
+            raise ValueError(
+                f"rollout_horizon [start, end, h_min, h_max] needs 0 <= start <= end and 1 <= h_min <= h_max, "
+                f"got {list(schedule)}"
+            )
+        return
+    raise ValueError(
+        f"rollout_horizon must be an int >= 1, MBPO's [start, end, h_min, h_max] (environment steps, horizons) or "
+        f"a function of the remaining progress; got {schedule!r}"
+    )
 
 
 class ACHGNDyna(SAC):
-    """Soft Actor-Critic with an AC-HGN world model (Dyna / MBPO: Janner et al. 2019, "When to trust your model").
+    """Soft Actor-Critic with a world model (Dyna; MBPO: Janner et al. 2019, "When to trust your model").
 
-    SAC's own ``train()`` updates the actor and critics; before it, when due, the world model is trained on
-    windows of the replay buffer and short imagined rollouts, branched from real states with the current
-    (stochastic) actor, fill a second buffer. SAC's batches then mix the two by ``real_ratio``
-    (:class:`MixedSampler`), so every SAC option and fix applies unchanged. The world model sees actions as SAC's
-    buffer stores them (rescaled to [-1, 1]).
+    The world model (AC-HGN by default, an ensemble of ``ensemble_size`` members with ``n_elites`` elites, MBPO's)
+    is refit every ``model_train_freq`` environment steps on windows of SAC's replay buffer, warm-started and
+    early-stopped on the newest windows, held out (:meth:`WorldModelTrainer.refit`). Every ``rollout_freq`` steps
+    ``branches_per_step * rollout_freq`` short imagined rollouts (:class:`ModelEnv`), branched from real states
+    with the current stochastic actor, go into a second buffer that keeps ``imagined_buffer_steps`` environment
+    steps' worth of them. SAC's own ``train()`` then runs ``gradient_steps`` updates per environment step on
+    batches that mix the two buffers by ``real_ratio`` (:class:`MixedSampler`), so every SAC option applies
+    unchanged. The world model sees actions as SAC's buffer stores them (rescaled to [-1, 1]); under
+    ``VecNormalize`` it models raw observations and the actor is given normalized ones.
 
-    Rewards of imagined transitions come from the environment's batched reward function where it offers one (the
-    seven sb3_achgn systems do: ``physics_spec.reward``), else ``reward_fn``, else a learned reward head.
-    Terminations: ``termination_fn`` if given; else never while the buffer holds no termination (envs that
-    only truncate); else a learned termination head. ``self.reward_source`` and ``self.termination_source`` say
-    which is used. Imagined states that are not finite, or beyond ``clip_sigma`` standard deviations of the real
-    observations, are dropped and counted (``dyna/dropped_fraction``); nothing is clipped.
+    Rewards of imagined transitions: the seven sb3_achgn systems' batched reward (``physics_spec.reward``); else
+    ``reward_fn``; else a closed form shipped for the Gymnasium task (:mod:`sb3_achgn.envs.task_functions`);
+    else a learned reward head. Terminations: ``termination_fn``; else the task's closed form; else never while
+    the real buffer holds no termination (tasks that only truncate); else a learned head. ``reward_source`` and
+    ``termination_source`` say which is used. Imagined states that are not finite, beyond ``clip_sigma`` standard
+    deviations of the real observations, or (with ``max_disagreement``) where the ensemble disagrees, end their
+    branch and are counted (``dyna/dropped_fraction``, ``dyna/uncertain_fraction``); nothing is clipped.
 
-    Every keyword of :class:`stable_baselines3.SAC`, plus:
+    Deviations from MBPO: SAC's entropy target and its two critics are SB3's (``policy_kwargs=dict(n_critics=...)``
+    and ``target_entropy`` are the knobs); rollouts are refreshed every ``rollout_freq`` steps rather than
+    every step; the held-out windows are the newest, not a random 20 %; the model is deterministic (no Gaussian
+    heads), its ensemble's spread is the uncertainty.
 
-    :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn"``, ``"lnn"``, ``"hgn"``, ...) or a
-        :class:`WorldModel` subclass.
-    :param world_model_kwargs: keyword arguments of the world model.
-    :param model_train_freq: environment steps between world-model refits (and imagination refreshes).
-    :param model_gradient_steps: world-model gradient steps per refit.
-    :param model_batch_size: windows per world-model gradient step.
+    Every keyword of :class:`stable_baselines3.SAC` (``gradient_steps`` defaults to 10 here, with ``real_ratio``
+    0.05: MBPO's model-heavy regime), plus:
+
+    :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...) or a
+        :class:`WorldModel` subclass (``ensemble_size=1`` only).
+    :param world_model_kwargs: keyword arguments of the world model (of each member).
+    :param ensemble_size: members of the world-model ensemble (1: a single model).
+    :param n_elites: members that predict (a random elite per imagined transition).
+    :param model_train_freq: environment steps between world-model refits.
+    :param model_gradient_steps: the most world-model gradient steps of one refit (it stops early on the held-out
+        windows after ``model_patience`` checks without improvement, every ``model_eval_every`` steps).
+    :param model_batch_size: windows per world-model gradient step (per member).
     :param model_window: steps per training window (the unroll trained through).
     :param model_learning_starts: environment steps before the first refit.
     :param model_learning_rate: world-model learning rate (None: the model's recommended one).
-    :param rollout_horizon: imagined steps per branch: an int, or a function of the remaining progress (1 -> 0).
-    :param rollout_batch_size: branch points per refresh.
-    :param model_buffer_size: refreshes of imagined data kept.
+    :param model_patience: held-out checks without improvement before a refit stops (0: never early).
+    :param model_eval_every: gradient steps between held-out checks in a refit.
+    :param model_holdout_fraction: the newest share of the replay buffer held out of training at each refit.
+    :param model_max_windows: the most training windows cut from the buffer per refit (its cost stays flat).
+    :param rollout_freq: environment steps between imagination refreshes.
+    :param branches_per_step: imagined branches per environment step (MBPO: 400).
+    :param rollout_horizon: imagined steps per branch: an int, MBPO's ``[start, end, h_min, h_max]`` in
+        environment steps, or a function of the remaining progress (1 -> 0).
+    :param max_disagreement: a branch stops where the elites disagree by more than this (normalized units,
+        :meth:`WorldModelEnsemble.disagreement`); None: never (MBPO).
+    :param imagined_buffer_steps: environment steps of imagined data retained (MBPO: one epoch, 1000).
     :param real_ratio: fraction of real transitions in each SAC batch.
-    :param reward_fn: ``(obs, action, next_obs) -> reward`` for batches of torch tensors, if the env has none.
-    :param termination_fn: ``(obs, action, next_obs) -> terminated`` (bool or 0/1) for batches of torch tensors.
+    :param reward_fn: ``(obs, action, next_obs) -> reward`` on batches of torch tensors, actions in the env's units.
+    :param termination_fn: ``(obs, action, next_obs) -> terminated`` (bool or 0/1), likewise.
     :param clip_sigma: imagined observations further than this many standard deviations of the real ones are dropped.
     """
 
@@ -82,7 +165,7 @@ class ACHGNDyna(SAC):
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        gradient_steps: int = 10,
         action_noise: Any = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -102,18 +185,26 @@ class ACHGNDyna(SAC):
         device: th.device | str = "auto",
         world_model: str | type[WorldModel] = "achgn",
         world_model_kwargs: dict[str, Any] | None = None,
+        ensemble_size: int = 7,
+        n_elites: int = 5,
         model_train_freq: int = 250,
-        model_gradient_steps: int = 100,
+        model_gradient_steps: int = 500,
         model_batch_size: int = 64,
-        model_window: int = 16,
-        model_learning_starts: int = 1000,
+        model_window: int = 4,
+        model_learning_starts: int = 250,
         model_learning_rate: float | None = None,
-        rollout_horizon: int | Callable[[float], int] = 1,
-        rollout_batch_size: int = 400,
-        model_buffer_size: int = 5,
-        real_ratio: float = 0.5,
-        reward_fn: RewardFn | None = None,
-        termination_fn: TerminationFn | None = None,
+        model_patience: int = 5,
+        model_eval_every: int = 50,
+        model_holdout_fraction: float = 0.1,
+        model_max_windows: int = 20_000,
+        rollout_freq: int = 250,
+        branches_per_step: int = 400,
+        rollout_horizon: HorizonSchedule = 1,
+        max_disagreement: float | None = None,
+        imagined_buffer_steps: int = 1000,
+        real_ratio: float = 0.05,
+        reward_fn: TransitionFn | None = None,
+        termination_fn: TransitionFn | None = None,
         clip_sigma: float = 10.0,
         _init_setup_model: bool = True,
     ) -> None:
@@ -122,19 +213,31 @@ class ACHGNDyna(SAC):
         if env is not None:  # None when SB3's `load` rebuilds the agent: the spaces come from the archive
             spaces_of = gym.make(env) if isinstance(env, str) else env
             check_spaces(spaces_of.observation_space, spaces_of.action_space)
-        if not 0.0 <= real_ratio <= 1.0:
-            raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}")
         self.world_model_name = world_model if isinstance(world_model, str) else world_model.__name__
         self.world_model_class = None if isinstance(world_model, str) else world_model
         self.world_model_kwargs = dict(world_model_kwargs or {})
+        self.ensemble_size, self.n_elites = ensemble_size, n_elites
         self.model_train_freq, self.model_gradient_steps = model_train_freq, model_gradient_steps
         self.model_batch_size, self.model_window = model_batch_size, model_window
         self.model_learning_starts, self.model_learning_rate = model_learning_starts, model_learning_rate
-        self.rollout_horizon, self.rollout_batch_size = rollout_horizon, rollout_batch_size
-        self.model_buffer_size, self.real_ratio, self.clip_sigma = model_buffer_size, real_ratio, clip_sigma
+        self.model_patience, self.model_eval_every = model_patience, model_eval_every
+        self.model_holdout_fraction, self.model_max_windows = model_holdout_fraction, model_max_windows
+        self.rollout_freq, self.branches_per_step = rollout_freq, branches_per_step
+        self.rollout_horizon, self.max_disagreement = rollout_horizon, max_disagreement
+        self.imagined_buffer_steps, self.real_ratio, self.clip_sigma = imagined_buffer_steps, real_ratio, clip_sigma
         self.reward_fn, self.termination_fn = reward_fn, termination_fn
+        self._check_keywords()
         self.world_model_failures = 0
-        self._last_model_train = 0
+        self._last_model_train = self._last_rollout = 0
+        self._model_ready = False
+        self._seen_termination = False
+        self.last_refit: RefitResult | None = None
+        """What the latest successful refit did (held-out MAE before and after, steps, seconds)."""
+        self.last_imagination: dict[str, float] = {}
+        """The latest imagination refresh's counts, as logged under ``dyna/``."""
+        self._model_setting: dict[str, Any] | None = None
+        """What rebuilds the world model and its reward source (sizes, dt, system, task id): set from the env
+        once, saved, and used by ``load`` when there is no env."""
         super().__init__(
             policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
             batch_size=batch_size, tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
@@ -148,6 +251,41 @@ class ACHGNDyna(SAC):
         if _init_setup_model:
             self._setup_model()
 
+    def _check_keywords(self) -> None:
+        """Refuse keywords that would silently do something else than asked, naming the fix."""
+        at_least_one = {
+            "model_train_freq": self.model_train_freq, "model_gradient_steps": self.model_gradient_steps,
+            "model_batch_size": self.model_batch_size, "model_window": self.model_window,
+            "model_eval_every": self.model_eval_every, "model_max_windows": self.model_max_windows,
+            "rollout_freq": self.rollout_freq, "branches_per_step": self.branches_per_step,
+            "imagined_buffer_steps": self.imagined_buffer_steps, "ensemble_size": self.ensemble_size,
+        }  # fmt: skip
+        for name, value in at_least_one.items():
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
+        for name, value in {
+            "model_learning_starts": self.model_learning_starts,
+            "model_patience": self.model_patience,
+        }.items():
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+                raise ValueError(f"{name} must be an integer of at least 0, got {value!r}")
+        if not 1 <= self.n_elites <= self.ensemble_size:
+            raise ValueError(f"n_elites must be in [1, ensemble_size={self.ensemble_size}], got {self.n_elites}")
+        if self.world_model_class is not None and self.ensemble_size > 1:
+            raise ValueError(
+                f"an ensemble is built from a registered world model name, not the class {self.world_model_name}: "
+                "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
+            )
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {self.real_ratio}")
+        if not 0.0 < self.model_holdout_fraction < 1.0:
+            raise ValueError(f"model_holdout_fraction must be in (0, 1), got {self.model_holdout_fraction}")
+        if not (isinstance(self.clip_sigma, int | float) and self.clip_sigma > 0 and math.isfinite(self.clip_sigma)):
+            raise ValueError(f"clip_sigma must be a positive number of standard deviations, got {self.clip_sigma!r}")
+        if self.max_disagreement is not None and not self.max_disagreement > 0:
+            raise ValueError(f"max_disagreement must be positive (or None: never stop), got {self.max_disagreement}")
+        check_horizon_schedule(self.rollout_horizon)
+
     # -- set-up --------------------------------------------------------------------------------------------------
     def _env_attr(self, name: str) -> Any:
         if self.env is None:
@@ -157,173 +295,243 @@ class ACHGNDyna(SAC):
         except AttributeError:
             return None
 
+    def _read_model_setting(self, obs_dim: int, act_dim: int) -> dict[str, Any]:
+        spec = self._env_attr("physics_spec")
+        dt = self._env_attr("dt")
+        env_spec = self._env_attr("spec")
+        if spec is None and not dt:
+            raise ValueError(
+                f"ACHGNDyna needs the environment's time step: {self.env} has no `dt` (MuJoCo and Gymnasium's "
+                "classic-control envs have one); wrap it to provide `dt`"
+            )
+        return {
+            "obs_dim": obs_dim, "act_dim": act_dim, "dt": float(spec.dt if spec is not None else dt),
+            "system": spec.name if spec is not None else None, "env_id": env_spec.id if env_spec is not None else None,
+        }  # fmt: skip
+
+    def _build_world_model(self, setting: dict[str, Any], spec: PhysicsSpec | None) -> WorldModel:
+        kwargs = self.world_model_kwargs
+        if self.world_model_class is not None:
+            return self.world_model_class(
+                setting["obs_dim"], setting["act_dim"], setting["dt"], physics_spec=spec, **kwargs
+            )
+        if spec is not None:
+            where: dict[str, Any] = {"system": spec}
+        else:
+            where = {"obs_dim": setting["obs_dim"], "act_dim": setting["act_dim"], "dt": setting["dt"]}
+        if self.ensemble_size == 1:
+            return make_world_model(self.world_model_name, **where, **kwargs)
+        return WorldModelEnsemble(
+            self.world_model_name, self.ensemble_size, self.n_elites, seed=self.seed, **where, **kwargs
+        )
+
     def _setup_model(self) -> None:
         super()._setup_model()
         obs_dim, act_dim = check_spaces(self.observation_space, self.action_space)
-        spec = self._env_attr("physics_spec")
-        dt = float(self._env_attr("dt") or 1.0)
-        if self.world_model_class is not None:
-            model = self.world_model_class(obs_dim, act_dim, dt, physics_spec=spec, **self.world_model_kwargs)
-        elif spec is not None:
-            model = make_world_model(self.world_model_name, system=spec, **self.world_model_kwargs)
-        else:
-            model = make_world_model(
-                self.world_model_name, obs_dim=obs_dim, act_dim=act_dim, dt=dt, **self.world_model_kwargs
-            )
-        self.world_model = model.to(self.device)
+        if self._model_setting is None:  # a new agent; `load` restores the saved setting before calling this
+            self._model_setting = self._read_model_setting(obs_dim, act_dim)
+        setting = self._model_setting
+        spec = get_physics_spec(setting["system"]) if setting["system"] is not None else None
+        self._physics_spec = spec
+        self._task = task_functions(setting["env_id"])
+        self.world_model = self._build_world_model(setting, spec).to(self.device)
         self.world_model_trainer = WorldModelTrainer(
             self.world_model, gradient_steps=self.model_gradient_steps, batch_size=self.model_batch_size,
-            learning_rate=self.model_learning_rate, progress_bar=False, device=str(self.device),
-            seed=self.seed or 0, fit_normalization=False,
+            learning_rate=self.model_learning_rate, eval_every=self.model_eval_every, patience=self.model_patience,
+            progress_bar=False, device=str(self.device), seed=self.seed or 0,
         )  # fmt: skip
         self.reward_head = RewardHead(obs_dim, act_dim).to(self.device)
         self.termination_head = TerminationHead(obs_dim).to(self.device)
         self.heads_optimizer = th.optim.Adam(
             [*self.reward_head.parameters(), *self.termination_head.parameters()], lr=1e-3
         )
-        self.reward_source = "env" if spec is not None else ("reward_fn" if self.reward_fn else "learned")
-        self._physics_spec = spec
-        max_horizon = max(self._horizon(p) for p in np.linspace(0.0, 1.0, 101))
+        if spec is not None:
+            self.reward_source = "env"
+        elif self.reward_fn is not None:
+            self.reward_source = "reward_fn"
+        else:
+            self.reward_source = "closed_form" if self._task is not None and self._task.reward else "learned"
+        max_horizon = largest_horizon(self.rollout_horizon)
         self.imagined_buffer = ReplayBuffer(
-            max(1, self.rollout_batch_size * max_horizon * self.model_buffer_size),
-            self.observation_space, self.action_space, device=self.device, n_envs=1,
-            handle_timeout_termination=False,
+            self.branches_per_step * self.imagined_buffer_steps * max_horizon, self.observation_space,
+            self.action_space, device=self.device, n_envs=1, handle_timeout_termination=False,
         )  # fmt: skip
         self._model_rng = np.random.default_rng(self.seed)
+        self._elite_generator = th.Generator().manual_seed(self.seed or 0)
+        self.model_env = ModelEnv(
+            self.world_model, self._imagined_reward, self._imagined_done, self.clip_sigma, self._elite_generator
+        )
         if self.verbose:
-            print(f"ACHGNDyna: world model {self.world_model_name}; imagined rewards from {self.reward_source}")
+            print(
+                f"ACHGNDyna: world model {self.world_model_name} (ensemble of {self.ensemble_size}); imagined rewards "
+                f"from {self.reward_source}"
+            )
 
     @property
     def termination_source(self) -> str:
+        """Where imagined terminations come from: ``termination_fn``, ``closed_form``, ``learned`` or ``never``."""
         if self.termination_fn is not None:
             return "termination_fn"
-        return "learned" if self._buffer_has_terminations() else "never"
+        if self._task is not None:
+            return "closed_form"
+        return "learned" if self._seen_termination else "never"
 
-    def _buffer_has_terminations(self) -> bool:
-        buffer = self.replay_buffer
-        if buffer is None or buffer.size() == 0:
-            return False
-        stored = slice(None) if buffer.full else slice(0, buffer.pos)
-        timeouts = buffer.timeouts[stored] if buffer.handle_timeout_termination else 0.0
-        return bool(np.any(buffer.dones[stored] * (1 - timeouts) > 0.5))
-
-    def _horizon(self, progress_remaining: float) -> int:
-        horizon = self.rollout_horizon
-        return max(1, int(horizon(progress_remaining) if callable(horizon) else horizon))
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip
+        # One look at each new transition (not a rescan of the buffer): a done that is not a timeout terminates.
+        if not self._seen_termination:
+            self._seen_termination = any(
+                done and not info.get("TimeLimit.truncated", False) for done, info in zip(dones, infos, strict=True)
+            )
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
     # -- training ------------------------------------------------------------------------------------------------
+    def learn(
+        self: SelfACHGNDyna,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "ACHGNDyna",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfACHGNDyna:
+        return super().learn(
+            total_timesteps=total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps, progress_bar=progress_bar,
+        )  # fmt: skip
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        due = self.num_timesteps - self._last_model_train >= self.model_train_freq
-        if self.num_timesteps >= self.model_learning_starts and due:
-            self._last_model_train = self.num_timesteps
-            if self._train_world_model():
-                self._imagine()
+        """Refit the world model when due, refresh the imagined buffer when due, then SAC's own update."""
+        if self.num_timesteps >= self.model_learning_starts:
+            if self.num_timesteps - self._last_model_train >= self.model_train_freq or not self._model_ready:
+                self._last_model_train = self.num_timesteps
+                self._refit()
+            if self._model_ready and (
+                self.num_timesteps - self._last_rollout >= self.rollout_freq or self.imagined_buffer.size() == 0
+            ):
+                self._last_rollout = self.num_timesteps
+                self._rollout(self.branches_per_step * self.rollout_freq)
         real = self.replay_buffer
-        self.replay_buffer = MixedSampler(real, self.imagined_buffer, self.real_ratio)  # type: ignore[assignment]
+        mixed = MixedSampler(real, self.imagined_buffer, self.real_ratio, self.gamma)
+        self.replay_buffer = mixed  # type: ignore[assignment]
         try:
             super().train(gradient_steps, batch_size)
         finally:
             self.replay_buffer = real
 
-    def _train_world_model(self) -> bool:
-        """Refit the world model (and the heads) on replay windows; False if there is nothing to train on yet."""
-        buffer = self.replay_buffer
+    def _refit(self) -> None:
+        """Refit the world model (and the heads) on replay windows, early-stopped on the newest, held out."""
         try:
-            validation = sample_buffer_windows(buffer, 256, self.model_window, self._model_rng)
+            train, holdout = sample_refit_windows(
+                self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
+                max_holdout=1000, rng=self._model_rng,
+            )  # fmt: skip
         except ValueError:
-            return False
-        stored = slice(None) if buffer.full else slice(0, buffer.pos)
-        obs = th.as_tensor(buffer.observations[stored].reshape(-1, buffer.obs_shape[0]), dtype=th.float32)
-        act = th.as_tensor(buffer.actions[stored].reshape(-1, buffer.action_dim), dtype=th.float32)
-        self.world_model.set_normalization(obs, act)
-        metrics: dict[str, float] = {}
+            return  # too little data yet; tried again at the next train() call
         try:
-            for _ in range(self.model_gradient_steps):
-                windows = sample_buffer_windows(buffer, self.model_batch_size, self.model_window, self._model_rng)
-                step = self.world_model_trainer.train_step(
-                    th.as_tensor(windows.observations, dtype=th.float32, device=self.device),
-                    th.as_tensor(windows.actions, dtype=th.float32, device=self.device),
-                )
-                metrics = step or metrics
-                self._train_heads()
+            result = self.world_model_trainer.refit(train, holdout=holdout)
         except TrainingDivergedError as error:
+            # The trainer restored this refit's best state (its starting one, if nothing was better).
             self.world_model_failures += 1
             self.logger.record("world_model/diverged", self.world_model_failures)
             if self.verbose:
-                print(f"ACHGNDyna: world-model training diverged, keeping the last good model ({error})")
-        for key, value in metrics.items():
-            self.logger.record(f"world_model/{key}", value)
+                print(f"ACHGNDyna: world-model refit diverged, keeping the state it started from ({error})")
+            return
+        self._model_ready = True
+        self.last_refit = result
+        self._train_heads(result.steps)
+        history = [entry for entry in result.history if len(entry) > 2]  # the entries with training metrics
+        for key in sorted({key for entry in history for key in entry} - {"step", "val_mae"}):
+            values = [entry[key] for entry in history if key in entry]
+            self.logger.record(f"world_model/{key}", float(np.mean(values)))  # the mean over the refit
+        self.logger.record("world_model/holdout_mae", result.best_val_mae)
+        self.logger.record("world_model/holdout_mae_before", result.initial_val_mae)
+        self.logger.record("world_model/refit_steps", result.steps)
+        self.logger.record("world_model/refit_seconds", result.wall_clock_s)
         self.logger.record("world_model/nonfinite_steps", self.world_model_trainer.nonfinite_steps)
-        self.logger.record("world_model/replay_mae", evaluate(self.world_model, validation).mae)
-        return True
 
-    def _train_heads(self) -> None:
-        """One step of the learned reward and termination heads on real transitions, where they are used."""
+    def _train_heads(self, steps: int) -> None:
+        """The learned reward and termination heads on real transitions, where they are used."""
         learn_reward, learn_done = self.reward_source == "learned", self.termination_source == "learned"
         if not (learn_reward or learn_done):
             return
-        # Raw (unnormalized) transitions, as the world model sees them; dones exclude timeouts.
-        batch = self.replay_buffer.sample(self.model_batch_size * self.model_window)
-        obs, act, next_obs = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
-        loss = th.zeros((), device=self.device)
-        if learn_reward:
-            loss = loss + F.mse_loss(self.reward_head(obs, act, next_obs), batch.rewards.flatten().float())
-        if learn_done:
-            logits = self.termination_head(next_obs)
-            loss = loss + F.binary_cross_entropy_with_logits(logits, batch.dones.flatten().float())
-        self.heads_optimizer.zero_grad()
-        loss.backward()
-        self.heads_optimizer.step()
+        for _ in range(max(1, steps)):
+            # Raw (unnormalized) transitions, as the world model sees them; dones exclude timeouts.
+            batch = self.replay_buffer.sample(256)
+            obs, act, next_obs = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
+            loss = th.zeros((), device=self.device)
+            if learn_reward:
+                loss = loss + F.mse_loss(self.reward_head(obs, act, next_obs), batch.rewards.flatten().float())
+            if learn_done:
+                logits = self.termination_head(next_obs)
+                loss = loss + F.binary_cross_entropy_with_logits(logits, batch.dones.flatten().float())
+            self.heads_optimizer.zero_grad()
+            loss.backward()
+            self.heads_optimizer.step()
 
-    @th.no_grad()
-    def _imagine(self) -> None:
-        """Branch ``rollout_batch_size`` rollouts from real states and store their transitions."""
-        horizon = self._horizon(self._current_progress_remaining)
-        real = self.replay_buffer.sample(self.rollout_batch_size)
-        obs = real.observations.float()
-        mean, std = self.world_model.obs_mean, self.world_model.obs_std
-        latent = self.world_model.encode(obs[:, None])
-        offset = self.world_model.decoding_offset(obs, latent)  # delta decoding predicts changes since the branch
-        alive = th.ones(len(obs), dtype=th.bool, device=obs.device)
-        stored = dropped = 0
-        for _ in range(horizon):
-            action, _ = self.actor.action_log_prob(obs)
-            latent = self.world_model.step(latent, action)
-            next_obs = self.world_model.decode(latent) + offset
-            ok = th.isfinite(next_obs).all(-1) & ((next_obs - mean).abs() <= self.clip_sigma * std).all(-1)
-            dropped += int((alive & ~ok).sum())
-            alive = alive & ok
-            if not alive.any():
-                break
-            env_action = th.as_tensor(self.policy.unscale_action(action.cpu().numpy()), device=obs.device)
-            reward = self._imagined_reward(obs, env_action, action, next_obs)
-            done = self._imagined_done(obs, env_action, next_obs)
-            keep = alive.cpu().numpy()
-            extend_buffer(
-                self.imagined_buffer, obs.cpu().numpy()[keep], next_obs.cpu().numpy()[keep],
-                action.cpu().numpy()[keep], reward.cpu().numpy()[keep], done.cpu().numpy()[keep],
-            )  # fmt: skip
-            stored += int(keep.sum())
-            alive = alive & (done < 0.5)
-            obs = th.where(alive[:, None], next_obs, obs)
-        self.logger.record("dyna/imagined_transitions", stored)
-        self.logger.record("dyna/horizon", horizon)
-        self.logger.record("dyna/dropped_fraction", dropped / max(1, dropped + stored))
-        self.logger.record("dyna/imagined_buffer_size", self.imagined_buffer.size())
+    def _imagination_policy(self, obs: th.Tensor) -> th.Tensor:
+        """The current stochastic actor, on observations as the actor sees them (normalized under VecNormalize)."""
+        if self._vec_normalize_env is not None:
+            normalized = self._vec_normalize_env.normalize_obs(obs.cpu().numpy())
+            obs = th.as_tensor(normalized, device=self.device)
+        action, _ = self.actor.action_log_prob(obs.float())
+        return action
 
-    def _imagined_reward(self, obs: th.Tensor, env_action: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> Any:
+    def imagine(self, n_branches: int, horizon: int | None = None) -> ImaginedRollout:
+        """``n_branches`` imagined rollouts from real states of the replay buffer (not stored)."""
+        horizon = horizon or horizon_at(self.rollout_horizon, self.num_timesteps, self._current_progress_remaining)
+        index = self._model_rng.integers(self.replay_buffer.size(), size=n_branches)
+        env_index = self._model_rng.integers(self.replay_buffer.n_envs, size=n_branches)
+        observations = self.replay_buffer.observations[index, env_index]  # (n_branches, obs_dim), raw
+        obs = th.as_tensor(observations, device=self.device)
+        return self.model_env.rollout(obs, self._imagination_policy, horizon, self.max_disagreement)
+
+    def _rollout(self, n_branches: int) -> None:
+        """Refresh the imagined buffer with ``n_branches`` new branches, in chunks that bound the memory."""
+        horizon = horizon_at(self.rollout_horizon, self.num_timesteps, self._current_progress_remaining)
+        counts = {"kept": 0, "dropped": 0, "uncertain": 0}
+        spreads = []
+        for start in range(0, n_branches, 10_000):
+            rollout = self.imagine(min(10_000, n_branches - start), horizon)
+            extend_buffer(self.imagined_buffer, rollout)
+            counts["kept"] += len(rollout)
+            counts["dropped"] += rollout.dropped
+            counts["uncertain"] += rollout.uncertain
+            spreads.append(rollout.mean_disagreement)
+        attempted = max(1, sum(counts.values()))
+        stats = {
+            "imagined_transitions": counts["kept"], "mean_length": counts["kept"] / max(1, n_branches),
+            "horizon": horizon, "dropped_fraction": counts["dropped"] / attempted,
+            "uncertain_fraction": counts["uncertain"] / attempted, "imagined_buffer_size": self.imagined_buffer.size(),
+        }  # fmt: skip
+        if isinstance(self.world_model, WorldModelEnsemble):
+            stats["disagreement"] = float(np.nanmean(spreads)) if counts["kept"] else math.nan
+        self.last_imagination = stats
+        for key, value in stats.items():
+            self.logger.record(f"dyna/{key}", value)
+
+    def _to_env_action(self, action: th.Tensor) -> th.Tensor:
+        """Actions in [-1, 1] (SAC's) to the env's units, in torch (``policy.unscale_action``)."""
+        low = th.as_tensor(self.action_space.low, dtype=action.dtype, device=action.device)
+        high = th.as_tensor(self.action_space.high, dtype=action.dtype, device=action.device)
+        return low + 0.5 * (action + 1.0) * (high - low)
+
+    def _imagined_reward(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        if self.reward_source == "learned":
+            return self.reward_head(obs.float(), action.float(), next_obs.float())
+        env_action = self._to_env_action(action)
         if self.reward_source == "env":
             return self._physics_spec.reward(obs.double(), env_action.double(), next_obs.double()).float()
-        if self.reward_source == "reward_fn":
-            return th.as_tensor(self.reward_fn(obs, env_action, next_obs), dtype=th.float32)
-        return self.reward_head(obs, action, next_obs)
+        reward_fn = self.reward_fn if self.reward_source == "reward_fn" else self._task.reward
+        return th.as_tensor(reward_fn(obs, env_action, next_obs), dtype=th.float32)
 
-    def _imagined_done(self, obs: th.Tensor, env_action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    def _imagined_done(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         source = self.termination_source
-        if source == "termination_fn":
-            return th.as_tensor(self.termination_fn(obs, env_action, next_obs), dtype=th.float32)
+        if source in ("termination_fn", "closed_form"):
+            function = self.termination_fn if source == "termination_fn" else self._task.termination
+            return th.as_tensor(function(obs, self._to_env_action(action), next_obs), dtype=th.float32)
         if source == "learned":
-            return (self.termination_head(next_obs) > 0).float()
+            return (self.termination_head(next_obs.float()) > 0).float()
         return th.zeros(len(obs), device=obs.device)
 
     # -- save / load ---------------------------------------------------------------------------------------------
@@ -331,7 +539,7 @@ class ACHGNDyna(SAC):
         return [
             *super()._excluded_save_params(),
             "world_model", "world_model_trainer", "reward_head", "termination_head", "heads_optimizer",
-            "imagined_buffer", "_model_rng", "_physics_spec",
+            "imagined_buffer", "model_env", "_model_rng", "_elite_generator", "_physics_spec", "_task",
         ]  # fmt: skip
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -343,16 +551,24 @@ class ACHGNDyna(SAC):
     def load(  # type: ignore[override]
         cls, path: str | pathlib.Path | io.BufferedIOBase, env: Any = None, device: th.device | str = "auto", **kwargs
     ) -> ACHGNDyna:
-        """SB3's ``load``; asking for another world model than the archive's raises :class:`WorldModelMismatchError`."""
-        asked = kwargs.get("world_model")
+        """SB3's ``load``, with its world model rebuilt from the archive alone (``env`` is optional).
+
+        Raises :class:`WorldModelMismatchError` for an archive of another algorithm (plain SAC) and when asked for
+        another world model than the archive's.
+        """
+        data, params, _ = load_from_zip_file(path, device="cpu", load_data=True)
+        if not data or "_model_setting" not in data or "world_model" not in (params or {}):
+            algorithm = data.get("policy_class", "an unknown policy") if data else "no data"
+            raise WorldModelMismatchError(
+                f"{path} is not an ACHGNDyna archive (it holds no world model; policy: {algorithm}): load a SAC "
+                "archive with stable_baselines3.SAC.load, or train an ACHGNDyna and save it"
+            )
+        asked = kwargs.pop("world_model", None)
         if asked is not None:
-            data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
-            saved = data.get("world_model_name") if data else None
             name = asked if isinstance(asked, str) else asked.__name__
-            if saved != name:
+            if data.get("world_model_name") != name:
                 raise WorldModelMismatchError(
-                    f"{path} holds an ACHGNDyna with world model {saved!r}, not {name!r}; load it without "
-                    "world_model= (or with the same one), or train a new agent"
+                    f"{path} holds an ACHGNDyna with world model {data.get('world_model_name')!r}, not {name!r}; "
+                    "load it without world_model= (or with the same one), or train a new agent"
                 )
-            kwargs.pop("world_model")
         return super().load(path, env=env, device=device, **kwargs)  # type: ignore[return-value]

@@ -57,10 +57,15 @@ def sample_buffer_windows(buffer: ReplayBuffer, n: int, steps: int, rng: np.rand
             "collect more steps first (model_learning_starts) or use a shorter model_window"
         )
     chosen = rng.integers(len(ages), size=n)
-    order = _time_order(buffer)  # ages count from the oldest stored transition, as in valid_window_starts
+    return _gather(buffer, ages[chosen], envs[chosen], steps)
+
+
+def _gather(buffer: ReplayBuffer, ages: np.ndarray, envs: np.ndarray, steps: int) -> Windows:
+    """The windows starting at ``ages`` (time-order positions) of env columns ``envs``, each ``(n,)``."""
+    order = _time_order(buffer)
     # (n, 1) + (steps,) -> buffer indices (n, steps) of each window's transitions
-    index = order[ages[chosen, None] + np.arange(steps)]
-    column = envs[chosen, None]
+    index = order[ages[:, None] + np.arange(steps)]
+    column = envs[:, None]
     first = buffer.observations[index[:, 0], column[:, 0]]  # (n, obs_dim)
     if buffer.optimize_memory_usage:
         following = buffer.observations[(index + 1) % buffer.buffer_size, column]
@@ -70,3 +75,35 @@ def sample_buffer_windows(buffer: ReplayBuffer, n: int, steps: int, rng: np.rand
     actions = buffer.actions[index, column]
     rewards = buffer.rewards[index, column]
     return Windows(observations.astype(np.float64), actions.astype(np.float32), rewards.astype(np.float64))
+
+
+def sample_refit_windows(
+    buffer: ReplayBuffer,
+    steps: int,
+    max_windows: int,
+    holdout_fraction: float,
+    max_holdout: int,
+    rng: np.random.Generator,
+) -> tuple[Windows, Windows]:
+    """``(train, holdout)`` windows for one refit, the valid starts computed once.
+
+    The held-out windows are the newest ones: they start in the last ``holdout_fraction`` of the stored
+    transitions, and no training window overlaps them, so their error is an error on data the model has not
+    trained on (random held-out windows of one buffer share transitions with training ones). The newest data is
+    also where the current policy goes, where imagination branches. At most ``max_windows`` training windows (drawn
+    without replacement among the valid starts) and ``max_holdout`` held-out ones: the cost of a refit is bounded
+    by its steps, not by the buffer's size.
+    """
+    ages, envs = valid_window_starts(buffer, steps)
+    n_stored = len(_time_order(buffer))
+    cut = int(n_stored * (1.0 - holdout_fraction))
+    held = np.nonzero(ages >= cut)[0]
+    kept = np.nonzero(ages + steps <= cut)[0]  # a training window ends before the held-out part begins
+    if len(held) < 2 or len(kept) == 0:
+        raise ValueError(
+            f"the replay buffer holds {len(kept)} training and {len(held)} held-out windows of {steps} steps; "
+            "collect more steps first (model_learning_starts) or use a shorter model_window"
+        )
+    held = rng.choice(held, size=min(len(held), max_holdout), replace=False)
+    kept = rng.choice(kept, size=min(len(kept), max_windows), replace=False)
+    return _gather(buffer, ages[kept], envs[kept], steps), _gather(buffer, ages[held], envs[held], steps)

@@ -72,9 +72,11 @@ class ReturnPreset:
     model_train_freq: int | None = None
     """Environment steps between world-model refits."""
     model_gradient_steps: int | None = None
-    """World-model gradient steps per refit."""
-    rollout_batch_size: int | None = None
-    """Imagined branches per refit."""
+    """The most world-model gradient steps per refit."""
+    branches_per_step: int | None = None
+    """Imagined branches per environment step."""
+    gradient_steps: int | None = None
+    """SAC's updates per environment step."""
     batch_size: int | None = None
     """SAC's batch size."""
     seed: int = 0
@@ -93,7 +95,8 @@ class SmokeReturnPreset(ReturnPreset):
     model_learning_starts: int | None = 100
     model_train_freq: int | None = 100
     model_gradient_steps: int | None = 5
-    rollout_batch_size: int | None = 32
+    branches_per_step: int | None = 4
+    gradient_steps: int | None = 1
     batch_size: int | None = 32
 
 

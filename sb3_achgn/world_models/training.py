@@ -151,8 +151,9 @@ class WorldModelTrainer:
             self._consecutive_failures += 1
             self._restore(self._snapshot)
             if self._consecutive_failures >= self.config.max_consecutive_failures:
+                failures, self._consecutive_failures = self._consecutive_failures, 0  # the next call starts afresh
                 raise TrainingDivergedError(
-                    f"{self._consecutive_failures} non-finite steps in a row ({self.nonfinite_steps} in all); "
+                    f"{failures} non-finite steps in a row ({self.nonfinite_steps} in all); "
                     "the model holds its last good state. Lower the learning rate or max_grad_norm."
                 )
             return None
@@ -304,7 +305,13 @@ class WorldModelTrainer:
         history: list[dict[str, Any]] = []
         bar = tqdm(range(1, steps + 1), desc=f"{self.model.name}", disable=not self.config.progress_bar)
         for step in bar:
-            metrics = self.train_step(*self._batch(observations, actions, rng))
+            try:
+                metrics = self.train_step(*self._batch(observations, actions, rng))
+            except TrainingDivergedError:
+                if best_state is not None:  # the best state so far, not the last snapshot, is what the caller keeps
+                    self._restore(best_state)
+                    self._snapshot = best_state
+                raise
             if metrics is not None and self._writer is not None:
                 for key, value in metrics.items():
                     self._writer.add_scalar(f"world_model/{key}", value, self.total_steps)
