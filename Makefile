@@ -50,7 +50,7 @@ test-deps:
 	fi
 
 run: install
-	$(BIN)/python -m sb3_achgn.dyna --env pendulum --output $(RUN_DIR)
+	$(BIN)/python -m sb3_achgn.dyna --env Pendulum-v1 --output $(RUN_DIR)
 
 test: install test-deps
 	$(BIN)/ruff check .

@@ -197,7 +197,7 @@ def test_quickstart_trains_evaluates_plots_and_saves(tmp_path, capsys):
     from sb3_achgn.dyna.quickstart import main
 
     argv = ["--timesteps", "300", "--eval-freq", "150", "--learning-starts", "100", "--eval-episodes", "2"]
-    argv += ["--max-episode-steps", "100"]
+    argv += ["--max-episode-steps", "100", "--world-model", "achgn"]
     result = main([*argv, "--env", "acrobot", "--output", str(tmp_path), "--no-progress"])
     evaluations = np.load(tmp_path / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [150, 300]
@@ -206,7 +206,20 @@ def test_quickstart_trains_evaluates_plots_and_saves(tmp_path, capsys):
     env = make("sb3_achgn/Acrobot-v0", seed=2, env_kwargs={"max_episode_steps": 100})
     returns, _ = evaluate_policy(loaded, env, n_eval_episodes=2, return_episode_rewards=True)
     assert result["eval_mean"] == pytest.approx(np.mean(returns))  # the printed number is the saved agent's
-    assert f"{result['random_mean']:.1f}" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"{result['random_mean']:.1f}" in out and "threshold 700 reached not within 300 steps" in out
+
+
+def test_quickstart_stops_at_the_threshold_and_cites_sac(tmp_path, capsys):
+    from sb3_achgn.dyna.quickstart import main, reference_sac_steps
+
+    argv = ["--timesteps", "600", "--eval-freq", "150", "--learning-starts", "100", "--eval-episodes", "1"]
+    result = main([*argv, "--threshold=-1e9", "--output", str(tmp_path), "--no-progress"])  # Pendulum-v1
+    assert result["timesteps"] == 150 and result["steps_to_threshold"] == 150  # stopped at the first evaluation
+    out = capsys.readouterr().out
+    assert reference_sac_steps("Pendulum-v1")  # the committed benchmark is there to cite
+    for algo, steps in reference_sac_steps("Pendulum-v1").items():
+        assert f"{algo} in the committed benchmark" in out and len(steps) >= 3
 
 
 @pytest.mark.parametrize("env", ["InvertedDoublePendulum-v5", "Reacher-v5"])

@@ -89,6 +89,23 @@ def test_cross_loading_is_refused_clearly(tmp_path):
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}).save(tmp_path / "sac")
     with pytest.raises(WorldModelMismatchError, match=r"not an ACHGNDyna archive.*SAC\.load"):
         ACHGNDyna.load(tmp_path / "sac")
+    model = agent("Pendulum-v1")
+    model.learn(120)
+    model.save(tmp_path / "dyna")
+    sac = SAC.load(tmp_path / "dyna")  # the reverse: SAC reads the actor and critics and ignores the world model
+    obs = model.replay_buffer.observations[:8, 0]
+    np.testing.assert_array_equal(sac.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def test_an_archive_saved_to_a_file_object_loads(tmp_path):
+    import io
+
+    model = agent("pendulum")
+    model.learn(150)
+    buffer = io.BytesIO()
+    model.save(buffer)
+    loaded = ACHGNDyna.load(buffer)
+    assert_same_state(state(loaded.world_model), state(model.world_model))
 
 
 # -- n-step returns and VecNormalize ---------------------------------------------------------------------------

@@ -31,12 +31,13 @@ default: &dyna
   model_learning_starts: 1000
   model_patience: 5
   model_eval_every: 50
-  # -- imagination (MBPO): branches per environment step, one-step rollouts, 5 % real data in SAC's batches
-  rollout_freq: 250
+  # -- imagination (MBPO's, refreshed every 25 steps): branches per environment step, one-step rollouts, half of
+  #    each SAC batch real (MBPO's 5 % learned slower than SAC on Pendulum-v1: docs/dyna.md, "Defaults")
+  rollout_freq: 25
   branches_per_step: 100
   rollout_horizon: 1
   imagined_buffer_steps: 1000
-  real_ratio: 0.05
+  real_ratio: 0.5
 
 # The seven systems (1000-step episodes, returns in [0, 1000]), keyed by their registered ids.
 sb3_achgn/Pendulum-v0:

@@ -40,17 +40,11 @@ from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line
 from sb3_achgn.data.preview import default_output
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import SYSTEMS
+from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
 from sb3_achgn.world_models import WORLD_MODELS
 
-#: Return thresholds for "steps to threshold" (override with ``--threshold system=value``). The seven systems'
-#: returns lie in [0, 1000]; 700 means upright most of an episode. Gymnasium's: their usual "solved" levels.
-THRESHOLDS: dict[str, float] = {
-    **{system: 700.0 for system in SYSTEMS},
-    "Pendulum-v1": -200.0,
-    "InvertedPendulum-v5": 950.0,
-    "InvertedDoublePendulum-v5": 9000.0,
-    "Reacher-v5": -5.0,
-}
+#: Return thresholds for "steps to threshold" (override with ``--threshold system=value``), by short name or id.
+THRESHOLDS: dict[str, float] = {key: value for key, value in RETURN_THRESHOLDS.items() if "/" not in key}
 DYNA_MODELS = ("achgn", "achgn_star", "dnn", "lnn", "hgn")
 
 
@@ -168,10 +162,10 @@ def run_one(
         "learning_starts": preset.learning_starts, "gradient_steps": 1, **preset.sac_kwargs, "seed": seed
     }  # fmt: skip
     if name == "sac":
-        model = SAC("MlpPolicy", env, device="cpu", **kwargs, **extra)
+        model = SAC("MlpPolicy", env, device="cpu", **{**kwargs, **extra})
     else:
         dyna = {"model_learning_starts": preset.learning_starts, **preset.dyna_kwargs}
-        model = ACHGNDyna("MlpPolicy", env, device="cpu", world_model=name, **kwargs, **dyna, **extra)
+        model = ACHGNDyna("MlpPolicy", env, device="cpu", world_model=name, **{**kwargs, **dyna, **extra})
 
     timesteps = preset.steps_for(system)
     rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)

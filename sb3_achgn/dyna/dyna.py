@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import math
 import pathlib
+import zipfile
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
@@ -13,7 +14,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.save_util import load_from_zip_file, recursive_getattr
 from stable_baselines3.common.type_aliases import MaybeCallback
 from torch.nn import functional as F
 
@@ -122,8 +123,10 @@ class ACHGNDyna(SAC):
     every step; the held-out windows are the newest, not a random 20 %; the model is deterministic (no Gaussian
     heads), its ensemble's spread is the uncertainty.
 
-    Every keyword of :class:`stable_baselines3.SAC` (``gradient_steps`` defaults to 10 here, with ``real_ratio``
-    0.05: MBPO's model-heavy regime), plus:
+    Every keyword of :class:`stable_baselines3.SAC` (``gradient_steps`` defaults to 10 here), plus the keywords
+    below. Their defaults were chosen on Pendulum-v1 at 10 updates per step (docs/dyna.md, "Defaults"): MBPO's
+    ``real_ratio`` 0.05 learned slower than SAC there, 0.5 did not; fresh imagination (``rollout_freq`` 25) beat
+    refreshes every 250 steps; ``branches_per_step`` 100 rather than MBPO's 400 keeps a CPU step affordable.
 
     :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...) or a
         :class:`WorldModel` subclass (``ensemble_size=1`` only).
@@ -197,12 +200,12 @@ class ACHGNDyna(SAC):
         model_eval_every: int = 50,
         model_holdout_fraction: float = 0.1,
         model_max_windows: int = 20_000,
-        rollout_freq: int = 250,
-        branches_per_step: int = 400,
+        rollout_freq: int = 25,
+        branches_per_step: int = 100,
         rollout_horizon: HorizonSchedule = 1,
         max_disagreement: float | None = None,
         imagined_buffer_steps: int = 1000,
-        real_ratio: float = 0.05,
+        real_ratio: float = 0.5,
         reward_fn: TransitionFn | None = None,
         termination_fn: TransitionFn | None = None,
         clip_sigma: float = 10.0,
@@ -542,10 +545,21 @@ class ACHGNDyna(SAC):
             "imagined_buffer", "model_env", "_model_rng", "_elite_generator", "_physics_spec", "_task",
         ]  # fmt: skip
 
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, variables = super()._get_torch_save_params()
-        extra = ["world_model", "world_model_trainer.optimizer", "reward_head", "termination_head", "heads_optimizer"]
-        return [*state_dicts, *extra], variables
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None) -> None:
+        """SB3's archive, which :meth:`stable_baselines3.SAC.load` reads too, plus the world model's member.
+
+        The world model, its optimizer and the learned heads go into ``achgn_dyna_world_model.pt`` inside the zip,
+        not among SB3's ``.pth`` parameters: SAC's loader ignores that member, so a plain SAC (rl_zoo3's
+        ``enjoy --algo sac``, a deployment) can load an ACHGNDyna's actor and critics.
+        """
+        super().save(path, exclude=exclude, include=include)
+        buffer = io.BytesIO()
+        th.save({name: recursive_getattr(self, name).state_dict() for name in WORLD_MODEL_STATE}, buffer)
+        target = _zip_path(path, "w") if isinstance(path, str | pathlib.Path) else path
+        if not isinstance(target, pathlib.Path):
+            target.seek(0)
+        with zipfile.ZipFile(target, "a") as archive:
+            archive.writestr(WORLD_MODEL_MEMBER, buffer.getvalue())
 
     @classmethod
     def load(  # type: ignore[override]
@@ -556,8 +570,15 @@ class ACHGNDyna(SAC):
         Raises :class:`WorldModelMismatchError` for an archive of another algorithm (plain SAC) and when asked for
         another world model than the archive's.
         """
-        data, params, _ = load_from_zip_file(path, device="cpu", load_data=True)
-        if not data or "_model_setting" not in data or "world_model" not in (params or {}):
+        source = _zip_path(path, "r") if isinstance(path, str | pathlib.Path) else path
+        if not isinstance(source, pathlib.Path):
+            source.seek(0)
+        with zipfile.ZipFile(source) as archive:
+            state_bytes = archive.read(WORLD_MODEL_MEMBER) if WORLD_MODEL_MEMBER in archive.namelist() else None
+        if not isinstance(source, pathlib.Path):
+            source.seek(0)
+        data, _, _ = load_from_zip_file(source, device="cpu", load_data=True)
+        if not data or "_model_setting" not in data or state_bytes is None:
             algorithm = data.get("policy_class", "an unknown policy") if data else "no data"
             raise WorldModelMismatchError(
                 f"{path} is not an ACHGNDyna archive (it holds no world model; policy: {algorithm}): load a SAC "
@@ -571,4 +592,36 @@ class ACHGNDyna(SAC):
                     f"{path} holds an ACHGNDyna with world model {data.get('world_model_name')!r}, not {name!r}; "
                     "load it without world_model= (or with the same one), or train a new agent"
                 )
-        return super().load(path, env=env, device=device, **kwargs)  # type: ignore[return-value]
+        if not isinstance(source, pathlib.Path):
+            source.seek(0)
+        model: ACHGNDyna = super().load(source, env=env, device=device, **kwargs)  # type: ignore[assignment]
+        state = th.load(io.BytesIO(state_bytes), map_location=model.device, weights_only=True)
+        for name in WORLD_MODEL_STATE:
+            try:
+                recursive_getattr(model, name).load_state_dict(state[name])
+            except (KeyError, RuntimeError, ValueError) as error:
+                raise WorldModelMismatchError(
+                    f"{path}: the saved {name} does not fit the {data.get('world_model_name')!r} world model its "
+                    f"settings rebuild ({error}); it was saved by another version of sb3-achgn: train a new agent"
+                ) from error
+        return model
+
+
+WORLD_MODEL_MEMBER = "achgn_dyna_world_model.pt"
+"""The zip member holding the world model's state (not a ``.pth``: SB3's loader takes every ``.pth`` for its own)."""
+WORLD_MODEL_STATE = (
+    "world_model",
+    "world_model_trainer.optimizer",
+    "reward_head",
+    "termination_head",
+    "heads_optimizer",
+)
+"""What that member holds: the attributes whose ``state_dict`` it stores."""
+
+
+def _zip_path(path: str | pathlib.Path, mode: str) -> pathlib.Path:
+    """The file SB3's ``save`` writes (``.zip`` added where the name has no suffix) or ``load`` reads."""
+    path = pathlib.Path(path)
+    if mode == "w":
+        return path if path.suffix else path.with_suffix(".zip")
+    return path if path.exists() or path.suffix == ".zip" else path.with_suffix(".zip")

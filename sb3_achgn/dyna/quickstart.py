@@ -1,7 +1,9 @@
-"""``python -m sb3_achgn.dyna`` (``make run``): train ACHGNDyna briefly, evaluate it against a random policy, plot.
+"""``python -m sb3_achgn.dyna`` (``make run``): train ACHGNDyna until it solves a task, evaluate it, plot.
 
-Trains on one system (the pendulum swing-up by default) with SB3's progress bar and an ``EvalCallback``, then
-evaluates the final policy and a uniformly random one on the same seeded evaluation episodes, writes the
+Trains on one task (Pendulum-v1 by default) with SB3's progress bar and an ``EvalCallback`` that stops training
+once the evaluation return reaches the task's threshold (SB3's ``StopTrainingOnRewardThreshold``), then
+evaluates the final policy and a uniformly random one on the same seeded evaluation episodes, prints the return
+with the task's scale and, from the committed RL benchmark, the steps SAC took to the same threshold; writes the
 learning curve (``learning_curve.png`` beside ``evaluations.npz`` and the training ``monitor.csv``) and saves
 the agent (``model.zip``).
 """
@@ -10,18 +12,25 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import EvalCallback
+from matplotlib.figure import Figure
+from stable_baselines3.common.callbacks import EvalCallback, StopTrainingOnRewardThreshold
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_achgn.benchmarks.plots import subplots
 from sb3_achgn.data.preview import default_output
 from sb3_achgn.dyna.dyna import ACHGNDyna
 from sb3_achgn.envs.registration import resolve_env_id
+from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
+
+REFERENCE = Path(__file__).resolve().parents[2] / "docs" / "results" / "rl-pendulum-v1-mbpo" / "summary.json"
+"""The committed RL benchmark whose SAC rows ``main`` prints beside ACHGNDyna's steps (in a source checkout)."""
+SCALES = {"Pendulum-v1": "returns from about -1600 (random) to about -150 (solved)"}
+"""How to read a task's return; the seven systems' lie in [0, 1000]."""
 
 
 def random_policy_returns(env_id: str, n_episodes: int, seed: int, env_kwargs: dict[str, Any]) -> np.ndarray:
@@ -54,7 +63,8 @@ def training_episodes(output: Path) -> tuple[np.ndarray, np.ndarray]:
 def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
     evaluations = np.load(output / "evaluations.npz")
     steps, results = evaluations["timesteps"], evaluations["results"]
-    figure, axis = subplots(figsize=(7, 4))
+    figure = Figure(figsize=(7, 4))  # no pyplot: no backend switched, nothing left open
+    axis = figure.subplots()
     mean, std = results.mean(1), results.std(1)
     axis.plot(steps, mean, "o-", label="ACHGNDyna, evaluation (deterministic)")
     axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
@@ -72,14 +82,27 @@ def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
     return path
 
 
+def reference_sac_steps(env_id: str, path: Path = REFERENCE) -> dict[str, list[int | None]]:
+    """SAC's steps to the threshold per seed in the committed benchmark, by its algorithm spec (empty: none)."""
+    if not path.exists():
+        return {}
+    rows = json.loads(path.read_text())["rows"]
+    return {
+        row["algo"]: row["steps_to_threshold"]
+        for row in rows
+        if row["system"] == env_id and row["algo"].startswith("sac")
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.dyna", description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="pendulum", help="a system's short name or any Gymnasium id")
-    parser.add_argument("--timesteps", type=int, default=15_000, help="environment steps of training")
-    parser.add_argument("--world-model", default="achgn", help="a world-model registry name")
-    parser.add_argument("--eval-freq", type=int, default=2500, help="environment steps between evaluations")
-    parser.add_argument("--eval-episodes", type=int, default=3)
-    parser.add_argument("--learning-starts", type=int, default=1000)
+    parser.add_argument("--env", default="Pendulum-v1", help="a system's short name or any Gymnasium id")
+    parser.add_argument("--timesteps", type=int, default=5000, help="the most environment steps of training")
+    parser.add_argument("--world-model", default="dnn_residual", help="a world-model registry name")
+    parser.add_argument("--eval-freq", type=int, default=250, help="environment steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--learning-starts", type=int, default=250)
+    parser.add_argument("--threshold", type=float, default=None, help="stop at this return (default: the task's)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="shorter episodes (default: the env's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto")
@@ -87,21 +110,27 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     env_id = resolve_env_id(args.env)
+    threshold = args.threshold if args.threshold is not None else RETURN_THRESHOLDS.get(env_id)
     output = args.output or default_output("achgn_dyna")
     output.mkdir(parents=True, exist_ok=True)
 
     env_kwargs = {} if args.max_episode_steps is None else {"max_episode_steps": args.max_episode_steps}
     env = make_vec_env(env_id, n_envs=1, seed=args.seed, monitor_dir=str(output), env_kwargs=env_kwargs)
     eval_env = make_vec_env(env_id, n_envs=1, seed=args.seed + 1, env_kwargs=env_kwargs)
+    stop = None if threshold is None else StopTrainingOnRewardThreshold(reward_threshold=threshold, verbose=0)
     callback = EvalCallback(
-        eval_env, n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(output), verbose=0
-    )
+        eval_env, n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(output), verbose=0,
+        callback_on_new_best=stop,
+    )  # fmt: skip
     model = ACHGNDyna(
         "MlpPolicy", env, world_model=args.world_model, learning_starts=args.learning_starts,
         model_learning_starts=args.learning_starts, seed=args.seed, device=args.device,
     )  # fmt: skip
     model.learn(args.timesteps, callback=callback, progress_bar=not args.no_progress)
     model.save(output / "model")
+    evaluations = np.load(output / "evaluations.npz")
+    reached = [int(step) for step, value in zip(evaluations["timesteps"], evaluations["results"].mean(1), strict=True)
+               if threshold is not None and value >= threshold]  # fmt: skip
 
     final_env = make_vec_env(env_id, n_envs=1, seed=args.seed + 2, env_kwargs=env_kwargs)
     returns, _ = evaluate_policy(model, final_env, n_eval_episodes=args.eval_episodes, return_episode_rewards=True)
@@ -109,15 +138,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     curve = plot_learning_curve(output, env_id, float(random_returns.mean()))
     result = {
         "env": env_id,
-        "timesteps": args.timesteps,
+        "timesteps": model.num_timesteps,
+        "threshold": threshold,
+        "steps_to_threshold": reached[0] if reached else None,
         "eval_mean": float(np.mean(returns)),
         "eval_std": float(np.std(returns)),
         "random_mean": float(random_returns.mean()),
+        "sac_steps_to_threshold": reference_sac_steps(env_id),
         "files": {"model": output / "model.zip", "learning_curve": curve, "evaluations": output / "evaluations.npz"},
     }
-    print(f"ACHGNDyna ({args.world_model}) on {env_id}, {args.timesteps} steps, seed {args.seed}:")
+    scale = SCALES.get(env_id, "returns in [0, 1000]" if env_id.startswith("sb3_achgn/") else "")
+    print(f"ACHGNDyna ({args.world_model}) on {env_id}, {model.num_timesteps} steps, seed {args.seed} ({scale}):")
     print(f"  mean evaluation return {result['eval_mean']:.1f} ± {result['eval_std']:.1f} over {args.eval_episodes} "
           f"episodes; random policy {result['random_mean']:.1f}")  # fmt: skip
+    if threshold is not None:
+        solved = f"at {result['steps_to_threshold']} steps" if reached else f"not within {model.num_timesteps} steps"
+        print(f"  threshold {threshold:g} reached {solved} (evaluations every {args.eval_freq} steps)")
+    for algo, steps in result["sac_steps_to_threshold"].items():
+        listed = ", ".join("not reached" if step is None else str(step) for step in steps)
+        print(f"  {algo} in the committed benchmark ({REFERENCE.parent.name}): {listed} steps, one per seed")
     for name, path in result["files"].items():
         print(f"  {name}: {path}")
     return result
