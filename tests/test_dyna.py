@@ -184,7 +184,8 @@ def test_a_diverging_world_model_is_survived(monkeypatch):
     before = parameters(model.world_model)
     model.learn(400)
     assert model.num_timesteps == 400  # SAC kept learning
-    assert model.world_model_failures >= 1 and model.logger.name_to_value["world_model/diverged"] >= 1
+    # refits at 100, 200, 300 and 400 steps, each given up after 3 non-finite steps; not one attempt per step
+    assert model.world_model_failures == 4 and model.world_model_trainer.nonfinite_steps == 12
     for a, b in zip(before, model.world_model.parameters(), strict=True):
         th.testing.assert_close(a, b.detach(), rtol=0, atol=0)  # the last good (here: initial) model is kept
 
@@ -219,7 +220,7 @@ def test_quickstart_stops_at_the_threshold_and_cites_sac(tmp_path, capsys):
     out = capsys.readouterr().out
     assert reference_sac_steps("Pendulum-v1")  # the committed benchmark is there to cite
     for algo, steps in reference_sac_steps("Pendulum-v1").items():
-        assert f"{algo} in the committed benchmark" in out and len(steps) >= 3
+        assert f"docs/results/{algo}" in out and len(steps) >= 3
 
 
 @pytest.mark.parametrize("env", ["InvertedDoublePendulum-v5", "Reacher-v5"])

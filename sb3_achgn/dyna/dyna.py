@@ -231,7 +231,8 @@ class ACHGNDyna(SAC):
         self.reward_fn, self.termination_fn = reward_fn, termination_fn
         self._check_keywords()
         self.world_model_failures = 0
-        self._last_model_train = self._last_rollout = 0
+        self._last_model_train: int | None = None  # no refit yet: the first is due at model_learning_starts
+        self._last_rollout = 0
         self._model_ready = False
         self._seen_termination = False
         self.last_refit: RefitResult | None = None
@@ -406,9 +407,9 @@ class ACHGNDyna(SAC):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Refit the world model when due, refresh the imagined buffer when due, then SAC's own update."""
         if self.num_timesteps >= self.model_learning_starts:
-            if self.num_timesteps - self._last_model_train >= self.model_train_freq or not self._model_ready:
-                self._last_model_train = self.num_timesteps
-                self._refit()
+            last = self._last_model_train
+            if (last is None or self.num_timesteps - last >= self.model_train_freq) and self._refit():
+                self._last_model_train = self.num_timesteps  # a refit ran (or diverged): the next is due in freq
             if self._model_ready and (
                 self.num_timesteps - self._last_rollout >= self.rollout_freq or self.imagined_buffer.size() == 0
             ):
@@ -422,15 +423,19 @@ class ACHGNDyna(SAC):
         finally:
             self.replay_buffer = real
 
-    def _refit(self) -> None:
-        """Refit the world model (and the heads) on replay windows, early-stopped on the newest, held out."""
+    def _refit(self) -> bool:
+        """Refit the world model (and the heads) on replay windows, early-stopped on the newest, held out.
+
+        False where the buffer holds too few windows yet (tried again at the next step); True once a refit ran,
+        even one that diverged (the next waits ``model_train_freq`` steps rather than failing at every step).
+        """
         try:
             train, holdout = sample_refit_windows(
                 self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
                 max_holdout=1000, rng=self._model_rng,
             )  # fmt: skip
         except ValueError:
-            return  # too little data yet; tried again at the next train() call
+            return False  # too little data yet
         try:
             result = self.world_model_trainer.refit(train, holdout=holdout)
         except TrainingDivergedError as error:
@@ -439,7 +444,7 @@ class ACHGNDyna(SAC):
             self.logger.record("world_model/diverged", self.world_model_failures)
             if self.verbose:
                 print(f"ACHGNDyna: world-model refit diverged, keeping the state it started from ({error})")
-            return
+            return True
         self._model_ready = True
         self.last_refit = result
         self._train_heads(result.steps)
@@ -452,6 +457,7 @@ class ACHGNDyna(SAC):
         self.logger.record("world_model/refit_steps", result.steps)
         self.logger.record("world_model/refit_seconds", result.wall_clock_s)
         self.logger.record("world_model/nonfinite_steps", self.world_model_trainer.nonfinite_steps)
+        return True
 
     def _train_heads(self, steps: int) -> None:
         """The learned reward and termination heads on real transitions, where they are used."""

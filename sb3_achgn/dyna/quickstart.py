@@ -27,8 +27,10 @@ from sb3_achgn.dyna.dyna import ACHGNDyna
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
 
-REFERENCE = Path(__file__).resolve().parents[2] / "docs" / "results" / "rl-pendulum-v1-mbpo" / "summary.json"
-"""The committed RL benchmark whose SAC rows ``main`` prints beside ACHGNDyna's steps (in a source checkout)."""
+RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
+REFERENCES = (RESULTS / "rl-pendulum-v1-mbpo" / "summary.json", RESULTS / "rl-pendulum-v1-sac" / "summary.json")
+"""The committed RL benchmarks whose SAC rows ``main`` prints beside ACHGNDyna's steps (in a source checkout): SAC
+at 10 and 20 updates per step, and at SB3's 1."""
 SCALES = {"Pendulum-v1": "returns from about -1600 (random) to about -150 (solved)"}
 """How to read a task's return; the seven systems' lie in [0, 1000]."""
 
@@ -82,23 +84,22 @@ def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
     return path
 
 
-def reference_sac_steps(env_id: str, path: Path = REFERENCE) -> dict[str, list[int | None]]:
-    """SAC's steps to the threshold per seed in the committed benchmark, by its algorithm spec (empty: none)."""
-    if not path.exists():
-        return {}
-    rows = json.loads(path.read_text())["rows"]
-    return {
-        row["algo"]: row["steps_to_threshold"]
-        for row in rows
-        if row["system"] == env_id and row["algo"].startswith("sac")
-    }
+def reference_sac_steps(env_id: str, paths: tuple[Path, ...] = REFERENCES) -> dict[str, list[int | None]]:
+    """SAC's steps to the threshold per seed in the committed benchmarks, by ``"<folder>: <algo>"`` (empty: none)."""
+    found = {}
+    for path in paths:
+        if path.exists():
+            for row in json.loads(path.read_text())["rows"]:
+                if row["system"] == env_id and row["algo"].startswith("sac"):
+                    found[f"{path.parent.name}: {row['algo']}"] = row["steps_to_threshold"]
+    return found
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.dyna", description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Pendulum-v1", help="a system's short name or any Gymnasium id")
     parser.add_argument("--timesteps", type=int, default=5000, help="the most environment steps of training")
-    parser.add_argument("--world-model", default="dnn_residual", help="a world-model registry name")
+    parser.add_argument("--world-model", default="achgn", help="a world-model registry name")
     parser.add_argument("--eval-freq", type=int, default=250, help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--learning-starts", type=int, default=250)
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"  threshold {threshold:g} reached {solved} (evaluations every {args.eval_freq} steps)")
     for algo, steps in result["sac_steps_to_threshold"].items():
         listed = ", ".join("not reached" if step is None else str(step) for step in steps)
-        print(f"  {algo} in the committed benchmark ({REFERENCE.parent.name}): {listed} steps, one per seed")
+        print(f"  SAC to the same threshold in docs/results/{algo}: {listed} steps, one per seed")
     for name, path in result["files"].items():
         print(f"  {name}: {path}")
     return result
