@@ -89,10 +89,11 @@ def test_budgets_are_numbers_and_learning_starts_1000(algo):
     config = load_config(algo)
     for env_id, hyperparams in config.items():
         assert isinstance(hyperparams["n_timesteps"], float | int), env_id  # "1e5" without !!float is a string
-        assert hyperparams["learning_starts"] == 1000
-        assert hyperparams.get("model_learning_starts", 1000) == 1000
+        starts = 250 if env_id == "Pendulum-v1" else 1000  # Pendulum-v1: its committed benchmark's settings
+        assert hyperparams["learning_starts"] == starts
+        assert hyperparams.get("model_learning_starts", starts) == starts
     assert all(1e5 <= config[env_id]["n_timesteps"] <= 3e5 for env_id in SEVEN)
-    assert config["Pendulum-v1"]["n_timesteps"] == 2e4
+    assert config["Pendulum-v1"]["n_timesteps"] == 5000
 
 
 @pytest.mark.parametrize("env_id", ENVS)

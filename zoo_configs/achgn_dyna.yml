@@ -1,8 +1,9 @@
 # ACHGNDyna hyperparameters in rl_zoo3's format, for `python -m sb3_achgn.train --algo achgn_dyna --env <name>`.
 #
 # ACHGNDyna is SAC plus a world model: the SAC keys of every entry equal those of the same entry in sac.yml
-# (tests/test_zoo.py checks it), so a comparison with plain SAC is fair. The Dyna keys are ACHGNDyna's defaults,
-# written out so that each run's config.yml records them; they are starting points, not tuned per system.
+# (tests/test_zoo.py checks it), so a comparison with plain SAC is fair: both make 10 updates per environment step.
+# The Dyna keys are ACHGNDyna's defaults, written out so that each run's config.yml records them; they were chosen
+# on Pendulum-v1 (docs/dyna.md, "Defaults"), not per system.
 # Override any key with `--hyperparams key:value` (e.g. `world_model:"'dnn'"`), the budget with `-n`.
 # PyYAML reads 1e5 as a string: such numbers need `!!float`.
 
@@ -68,11 +69,14 @@ sb3_achgn/Acro3Bot-v0:
   <<: *dyna
   n_timesteps: !!float 3e5
 
-# Gymnasium tasks: no physics spec, so imagined rewards come from a learned head (and, for the two MuJoCo tasks,
-# which terminate, terminations too).
+# Gymnasium tasks: no physics spec; imagined rewards and terminations come from the closed forms of
+# sb3_achgn.envs.task_functions (Pendulum-v1, InvertedPendulum-v5, InvertedDoublePendulum-v5).
+# The settings of the committed Pendulum-v1 benchmark (docs/results/rl-pendulum-v1-mbpo): 250 random steps first.
 Pendulum-v1:
   <<: *dyna
-  n_timesteps: !!float 2e4
+  n_timesteps: 5000
+  learning_starts: 250
+  model_learning_starts: 250
 
 InvertedPendulum-v5:
   <<: *dyna

@@ -41,9 +41,11 @@ sb3_achgn/Acro3Bot-v0:
   n_timesteps: !!float 3e5
 
 # Gymnasium tasks.
+# The settings of the committed Pendulum-v1 benchmark (docs/results/rl-pendulum-v1-mbpo): 250 random steps first.
 Pendulum-v1:
   <<: *sac
-  n_timesteps: !!float 2e4
+  n_timesteps: 5000
+  learning_starts: 250
 
 InvertedPendulum-v5:
   <<: *sac

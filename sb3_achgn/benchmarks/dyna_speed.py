@@ -99,7 +99,7 @@ def bench_step_cost(
     world_models: Sequence[str] = ("achgn",),
     ensemble_size: int = 7,
     gradient_steps: int = 10,
-    branches_per_step: int = 400,
+    branches_per_step: int = 100,
     steps: int = 500,
     repeats: int = 3,
     learning_starts: int = 500,

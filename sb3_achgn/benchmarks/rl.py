@@ -460,7 +460,8 @@ def plot_learning_curves(runs: list[Run], thresholds: dict[str, float], path: Pa
             steps = group[0].eval_steps[:length]
             returns = np.stack([run.eval_returns[:length] for run in group])  # (seeds, evaluations)
             stats = np.array([mean_ci(column) for column in returns.T]).reshape(-1, 2)
-            label = "SAC" if algo == "sac" else f"ACHGNDyna-{algo}"
+            name = parse_algo(algo)[0]
+            label = algo.replace("sac", "SAC", 1) if name == "sac" else f"ACHGNDyna-{algo}"
             axis.plot(steps, stats[:, 0], "o-", ms=3, label=f"{label} ({len(group)} seeds)")
             axis.fill_between(steps, stats[:, 0] - stats[:, 1], stats[:, 0] + stats[:, 1], alpha=0.2)
         if system in thresholds:

@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--dyna-ensemble-size", type=int, default=7, help="dyna section: world-model members")
     parser.add_argument("--dyna-gradient-steps", type=int, default=10, help="dyna section: updates per env step, both")
-    parser.add_argument("--dyna-branches-per-step", type=int, default=400, help="dyna section: imagined branches/step")
+    parser.add_argument("--dyna-branches-per-step", type=int, default=100, help="dyna section: imagined branches/step")
     parser.add_argument("--dyna-steps", type=int, default=500, help="dyna section: environment steps per round")
     parser.add_argument("--dyna-learning-starts", type=int, default=500, help="dyna section: learning starts, both")
     parser.add_argument(

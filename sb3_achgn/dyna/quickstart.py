@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 REFERENCES = (RESULTS / "rl-pendulum-v1-mbpo" / "summary.json", RESULTS / "rl-pendulum-v1-sac" / "summary.json")
 """The committed RL benchmarks whose SAC rows ``main`` prints beside ACHGNDyna's steps (in a source checkout): SAC
 at 10 and 20 updates per step, and at SB3's 1."""
-SCALES = {"Pendulum-v1": "returns from about -1600 (random) to about -150 (solved)"}
+SCALES = {"Pendulum-v1": "returns are at most 0; -200 and above counts as solved"}
 """How to read a task's return; the seven systems' lie in [0, 1000]."""
 
 
@@ -85,13 +86,20 @@ def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
 
 
 def reference_sac_steps(env_id: str, paths: tuple[Path, ...] = REFERENCES) -> dict[str, list[int | None]]:
-    """SAC's steps to the threshold per seed in the committed benchmarks, by ``"<folder>: <algo>"`` (empty: none)."""
+    """SAC's steps to the threshold per seed in the committed benchmarks (empty: none), keyed by where and how:
+    ``"rl-pendulum-v1-mbpo: sac, 10 updates per step"``."""
     found = {}
     for path in paths:
-        if path.exists():
-            for row in json.loads(path.read_text())["rows"]:
-                if row["system"] == env_id and row["algo"].startswith("sac"):
-                    found[f"{path.parent.name}: {row['algo']}"] = row["steps_to_threshold"]
+        if not path.exists():
+            continue
+        settings = json.loads((path.parent / "settings.json").read_text())
+        for row in json.loads(path.read_text())["rows"]:
+            if row["system"] != env_id or not row["algo"].startswith("sac"):
+                continue
+            # the updates per step: the bracket's, else the benchmark's SAC keywords', else the benchmark's 1
+            bracket = re.search(r"gradient_steps=(\d+)", row["algo"])
+            updates = int(bracket.group(1)) if bracket else settings["sac_kwargs"].get("gradient_steps", 1)
+            found[f"{path.parent.name}: {row['algo']}, {updates} updates per step"] = row["steps_to_threshold"]
     return found
 
 

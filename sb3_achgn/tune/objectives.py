@@ -77,6 +77,8 @@ class ReturnPreset:
     """Imagined branches per environment step."""
     gradient_steps: int | None = None
     """SAC's updates per environment step."""
+    ensemble_size: int | None = None
+    """World-model ensemble members (``n_elites`` follows, up to 5)."""
     batch_size: int | None = None
     """SAC's batch size."""
     seed: int = 0
@@ -97,6 +99,7 @@ class SmokeReturnPreset(ReturnPreset):
     model_gradient_steps: int | None = 5
     branches_per_step: int | None = 4
     gradient_steps: int | None = 1
+    ensemble_size: int | None = 2
     batch_size: int | None = 32
 
 
@@ -218,6 +221,8 @@ class ReturnObjective:
         self.base_kwargs = dict(base_kwargs or {})
         budget = ("n_timesteps", "n_evaluations", "eval_episodes", "max_episode_steps", "seed")
         chosen = {key: value for key, value in asdict(preset).items() if key not in budget and value is not None}
+        if "ensemble_size" in chosen:
+            chosen["n_elites"] = min(5, chosen["ensemble_size"])
         self.hyperparameters = {**(hyperparameters or {}), **chosen}
 
     @property
