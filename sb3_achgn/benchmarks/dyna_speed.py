@@ -38,13 +38,11 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_achgn.dyna import ACHGNDyna
-from sb3_achgn.dyna.windows import sample_refit_windows, valid_window_starts
+from sb3_achgn.dyna.windows import valid_window_starts
 from sb3_achgn.envs.registration import resolve_env_id
 
 SAC_KEYWORDS = frozenset(inspect.signature(SAC.__init__).parameters) - {"self", "policy", "env", "_init_setup_model"}
 """The keywords of ``dyna_kwargs`` that SAC is given too, so that both agents differ only by the world model."""
-MAX_HOLDOUT = 1000
-"""The most held-out windows of a refit, as ``ACHGNDyna._refit`` passes to :func:`sample_refit_windows`."""
 TIMES = ("refit_s", "training_s", "windows_s")
 """A refit's timed parts: all of ``_refit()``, the trainer's share of it, and the window cutting timed alone."""
 
@@ -265,10 +263,7 @@ def time_refit(agent: ACHGNDyna) -> tuple[float, float]:
 def time_windows(agent: ACHGNDyna, rng: np.random.Generator) -> float:
     """Seconds of cutting one refit's windows from ``agent``'s replay buffer, as ``_refit()`` cuts them."""
     start = time.perf_counter()
-    sample_refit_windows(
-        agent.replay_buffer, agent.model_window, agent.model_max_windows, agent.model_holdout_fraction,
-        max_holdout=MAX_HOLDOUT, rng=rng,
-    )  # fmt: skip
+    agent.refit_windows(rng)
     return time.perf_counter() - start
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import math
 import pathlib
 import zipfile
@@ -14,10 +15,11 @@ import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.save_util import load_from_zip_file, recursive_getattr
+from stable_baselines3.common.save_util import recursive_getattr
 from stable_baselines3.common.type_aliases import MaybeCallback
 from torch.nn import functional as F
 
+from sb3_achgn.data.dataset import Windows
 from sb3_achgn.dyna.imagination import (
     ImaginedRollout,
     MixedSampler,
@@ -45,6 +47,10 @@ SelfACHGNDyna = TypeVar("SelfACHGNDyna", bound="ACHGNDyna")
 HorizonSchedule = int | Sequence[int] | Callable[[float], int]
 """An int; MBPO's ``[start, end, h_min, h_max]`` (h_min until ``start`` environment steps, then linear to h_max at
 ``end``); or a function of the remaining progress (1 -> 0), as SB3's schedules are."""
+
+
+MODEL_MAX_HOLDOUT = 1000
+"""The most held-out windows of a refit (MBPO holds out at most 5000 transitions)."""
 
 
 class WorldModelMismatchError(ValueError):
@@ -233,7 +239,6 @@ class ACHGNDyna(SAC):
         self.world_model_failures = 0
         self._last_model_train: int | None = None  # no refit yet: the first is due at model_learning_starts
         self._last_rollout = 0
-        self._model_ready = False
         self._seen_termination = False
         self.last_refit: RefitResult | None = None
         """What the latest successful refit did (held-out MAE before and after, steps, seconds)."""
@@ -410,7 +415,7 @@ class ACHGNDyna(SAC):
             last = self._last_model_train
             if (last is None or self.num_timesteps - last >= self.model_train_freq) and self._refit():
                 self._last_model_train = self.num_timesteps  # a refit ran (or diverged): the next is due in freq
-            if self._model_ready and (
+            if self.last_refit is not None and (
                 self.num_timesteps - self._last_rollout >= self.rollout_freq or self.imagined_buffer.size() == 0
             ):
                 self._last_rollout = self.num_timesteps
@@ -430,10 +435,7 @@ class ACHGNDyna(SAC):
         even one that diverged (the next waits ``model_train_freq`` steps rather than failing at every step).
         """
         try:
-            train, holdout = sample_refit_windows(
-                self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
-                max_holdout=1000, rng=self._model_rng,
-            )  # fmt: skip
+            train, holdout = self.refit_windows(self._model_rng)
         except ValueError:
             return False  # too little data yet
         try:
@@ -445,8 +447,7 @@ class ACHGNDyna(SAC):
             if self.verbose:
                 print(f"ACHGNDyna: world-model refit diverged, keeping the state it started from ({error})")
             return True
-        self._model_ready = True
-        self.last_refit = result
+        self.last_refit = result  # from now on imagination runs
         self._train_heads(result.steps)
         history = [entry for entry in result.history if len(entry) > 2]  # the entries with training metrics
         for key in sorted({key for entry in history for key in entry} - {"step", "val_mae"}):
@@ -458,6 +459,13 @@ class ACHGNDyna(SAC):
         self.logger.record("world_model/refit_seconds", result.wall_clock_s)
         self.logger.record("world_model/nonfinite_steps", self.world_model_trainer.nonfinite_steps)
         return True
+
+    def refit_windows(self, rng: np.random.Generator) -> tuple[Windows, Windows]:
+        """A refit's ``(train, holdout)`` windows cut from the replay buffer (:func:`sample_refit_windows`)."""
+        return sample_refit_windows(
+            self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
+            max_holdout=MODEL_MAX_HOLDOUT, rng=rng,
+        )  # fmt: skip
 
     def _train_heads(self, steps: int) -> None:
         """The learned reward and termination heads on real transitions, where they are used."""
@@ -580,12 +588,12 @@ class ACHGNDyna(SAC):
         if not isinstance(source, pathlib.Path):
             source.seek(0)
         with zipfile.ZipFile(source) as archive:
-            state_bytes = archive.read(WORLD_MODEL_MEMBER) if WORLD_MODEL_MEMBER in archive.namelist() else None
-        if not isinstance(source, pathlib.Path):
-            source.seek(0)
-        data, _, _ = load_from_zip_file(source, device="cpu", load_data=True)
-        if not data or "_model_setting" not in data or state_bytes is None:
-            algorithm = data.get("policy_class", "an unknown policy") if data else "no data"
+            names = archive.namelist()
+            state_bytes = archive.read(WORLD_MODEL_MEMBER) if WORLD_MODEL_MEMBER in names else None
+            # SB3's "data" member, as JSON only (its cloudpickled values are left for `super().load` to read)
+            data = json.loads(archive.read("data")) if "data" in names else {}
+        if "_model_setting" not in data or state_bytes is None:
+            algorithm = data.get("policy_class", {}).get(":type:", "unknown") if data else "no data"
             raise WorldModelMismatchError(
                 f"{path} is not an ACHGNDyna archive (it holds no world model; policy: {algorithm}): load a SAC "
                 "archive with stable_baselines3.SAC.load, or train an ACHGNDyna and save it"
