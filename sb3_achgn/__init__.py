@@ -7,12 +7,13 @@ from sb3_achgn.envs import SYSTEMS, get_physics_spec, make
 
 __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 
-__all__ = ["SYSTEMS", "ACHGNDyna", "__version__", "envs", "get_physics_spec", "make"]
+__all__ = ["SYSTEMS", "ACHGNDyna", "ACHGNDynaCrossQ", "ACHGNDynaTQC", "__version__", "envs", "get_physics_spec", "make"]
+DYNA_AGENTS = ("ACHGNDyna", "ACHGNDynaCrossQ", "ACHGNDynaTQC")
 
 
-def __getattr__(name: str):  # ACHGNDyna imports torch and SB3: load it on first use, not with the envs
-    if name == "ACHGNDyna":
-        from sb3_achgn.dyna import ACHGNDyna
+def __getattr__(name: str):  # the Dyna agents import torch and SB3: load them on first use, not with the envs
+    if name in DYNA_AGENTS:
+        from sb3_achgn import dyna
 
-        return ACHGNDyna
+        return getattr(dyna, name)
     raise AttributeError(f"module 'sb3_achgn' has no attribute {name!r}")
