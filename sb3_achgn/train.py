@@ -1,10 +1,12 @@
-"""``python -m sb3_achgn.train``: rl_zoo3's training script, with ACHGNDyna and the seven systems known to it.
+"""``python -m sb3_achgn.train``: rl_zoo3's training script, with the Dyna agents and the seven systems known to it.
 
     python -m sb3_achgn.train --algo achgn_dyna --env pendulum --seed 0
+    python -m sb3_achgn.train --algo achgn_dyna_crossq --env Pendulum-v1
     python -m sb3_achgn.train --algo sac --env cart2pole -n 50000 --eval-freq 5000
 
-Before handing over to rl_zoo3's own ``train()``, this module adds ``achgn_dyna`` to rl_zoo3's algorithm table
-(and a hyperparameter sampler for ``-optimize``), translates a short ``--env`` name (``pendulum``) to its
+Before handing over to rl_zoo3's own ``train()``, this module adds ``achgn_dyna`` (SAC), ``achgn_dyna_crossq`` and
+``achgn_dyna_tqc`` to rl_zoo3's algorithm table (with hyperparameter samplers for ``-optimize`` where rl_zoo3 has
+one for the base agent: SAC and TQC, not CrossQ), translates a short ``--env`` name (``pendulum``) to its
 Gymnasium id (``sb3_achgn/Pendulum-v0``, the key rl_zoo3 looks hyperparameters up by), and, unless ``-conf`` is
 given, reads the hyperparameters from ``zoo_configs/<algo>.yml`` where that file exists. Every other flag is
 rl_zoo3's, unchanged, and models land where rl_zoo3 puts them: ``logs/<algo>/<env>_<run>/<env>.zip``, with
@@ -21,15 +23,18 @@ from pathlib import Path
 from typing import Any
 
 import optuna
+import yaml
 from rl_zoo3 import hyperparams_opt
 from rl_zoo3.train import train as zoo_train
 from rl_zoo3.utils import ALGOS
 
-from sb3_achgn.dyna import ACHGNDyna
+from sb3_achgn.dyna import ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC
 from sb3_achgn.envs import UnknownEnvironmentError, resolve_env_id
 
 ALGO = "achgn_dyna"
 """ACHGNDyna's name in rl_zoo3's tables, and so in ``--algo`` and in the log folder."""
+DYNA_ALGOS: dict[str, type] = {ALGO: ACHGNDyna, "achgn_dyna_crossq": ACHGNDynaCrossQ, "achgn_dyna_tqc": ACHGNDynaTQC}
+"""Every Dyna agent by its rl_zoo3 name; the base agent's name is what follows ``achgn_dyna_`` (``sac`` alone)."""
 
 ZOO_CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
 """The project's rl_zoo3 hyperparameter files, one per algorithm (``achgn_dyna.yml``, ``sac.yml``), beside the
@@ -40,7 +45,17 @@ def sample_achgn_dyna_params(
     trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
 ) -> dict[str, Any]:
     """rl_zoo3's SAC search space, plus three Dyna settings: the real-data ratio, the horizon and the refit period."""
-    params = hyperparams_opt.sample_sac_params(trial, n_actions, n_envs, additional_args)
+    return _with_dyna_params(trial, hyperparams_opt.sample_sac_params(trial, n_actions, n_envs, additional_args))
+
+
+def sample_achgn_dyna_tqc_params(
+    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
+) -> dict[str, Any]:
+    """rl_zoo3's TQC search space (SAC's and the quantiles), plus the same three Dyna settings."""
+    return _with_dyna_params(trial, hyperparams_opt.sample_tqc_params(trial, n_actions, n_envs, additional_args))
+
+
+def _with_dyna_params(trial: optuna.Trial, params: dict[str, Any]) -> dict[str, Any]:
     params["real_ratio"] = trial.suggest_float("real_ratio", 0.05, 0.95)
     params["rollout_horizon"] = trial.suggest_int("rollout_horizon", 1, 5)
     params["model_train_freq"] = trial.suggest_categorical("model_train_freq", [100, 250, 1000])
@@ -48,15 +63,18 @@ def sample_achgn_dyna_params(
 
 
 def register() -> None:
-    """Make ``achgn_dyna`` an rl_zoo3 algorithm: train, enjoy, ``-optimize`` and loading a study's trial.
+    """Make the Dyna agents rl_zoo3 algorithms: train, enjoy, ``-optimize`` and loading a study's trial.
 
     rl_zoo3 reads these module-level dicts when its scripts run, so this must happen before them; calling it
     again changes nothing. Importing :mod:`sb3_achgn` (done here) registers the seven systems with Gymnasium.
     """
-    ALGOS[ALGO] = ACHGNDyna
+    ALGOS.update(DYNA_ALGOS)
     hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO] = sample_achgn_dyna_params
-    # rl_zoo3's off-policy converter rebuilds SAC's values from a study's raw ones; the Dyna keys pass unchanged.
-    hyperparams_opt.HYPERPARAMS_CONVERTER[ALGO] = hyperparams_opt.convert_offpolicy_params
+    hyperparams_opt.HYPERPARAMS_SAMPLER["achgn_dyna_tqc"] = sample_achgn_dyna_tqc_params
+    # rl_zoo3's off-policy converter rebuilds SAC's (and TQC's) values from a study's raw ones; the Dyna keys pass
+    # unchanged.
+    for name in (ALGO, "achgn_dyna_tqc"):
+        hyperparams_opt.HYPERPARAMS_CONVERTER[name] = hyperparams_opt.convert_offpolicy_params
 
 
 def config_file(algo: str) -> Path | None:
@@ -88,17 +106,25 @@ def _env_id(name: str) -> str:
 
 
 def zoo_argv(argv: Sequence[str]) -> list[str]:
-    """The command line rl_zoo3's ``train()`` gets: the env translated, and our config file unless ``-conf`` is set."""
+    """The command line rl_zoo3's ``train()`` gets: the env translated, and our config file unless ``-conf`` is set.
+
+    Our file is used where it lists the env, or where rl_zoo3 has no file of its own for the algorithm (the Dyna
+    agents); otherwise rl_zoo3's tuned entry wins (``--algo tqc --env HalfCheetah-v4`` keeps rl_zoo3's TQC settings
+    rather than our ``default``).
+    """
     args = translate_env(argv)
-    # Only the two flags that matter here, parsed the way rl_zoo3's parser will (prefixes included); the rest is
+    # Only the flags that matter here, parsed the way rl_zoo3's parser will (prefixes included); the rest is
     # rl_zoo3's business, including errors.
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--algo", default="ppo")
+    parser.add_argument("--env", default="CartPole-v1")
     parser.add_argument("-conf", "--conf-file", default=None)
     known, _ = parser.parse_known_args(args)
     config = config_file(known.algo)
     if known.conf_file is None and config is not None:
-        args = ["--conf-file", str(config), *args]  # first, so that it ends no list of values (--hyperparams)
+        zoo_own = Path(hyperparams_opt.__file__).parent / "hyperparams" / f"{known.algo}.yml"
+        if not zoo_own.is_file() or known.env in yaml.safe_load(config.read_text()):
+            args = ["--conf-file", str(config), *args]  # first, so that it ends no list of values (--hyperparams)
     return args
 
 

@@ -51,6 +51,9 @@ def test_every_agent_carries_the_same_dyna_code():
         assert cls.__mro__[1] is DynaMixin  # the mixin first, then the agent
         for method in ("train", "save", "_refit", "imagine", "_setup_model"):
             assert getattr(cls, method) is getattr(DynaMixin, method) or method == "load"
+    assert {"policy_delay", "world_model", "real_ratio", "learning_rate"} <= ACHGNDynaCrossQ.keywords()
+    assert "top_quantiles_to_drop_per_net" in ACHGNDynaTQC.keywords() and "policy_delay" not in ACHGNDyna.keywords()
+    assert "tau" not in DynaMixin.keywords() and "world_model" in DynaMixin.keywords()
     assert ACHGNDyna("MlpPolicy", "Pendulum-v1", world_model="dnn").gradient_steps == 10  # unchanged for SAC users
     assert ACHGNDynaCrossQ("MlpPolicy", "Pendulum-v1", world_model="dnn").gradient_steps == 1  # CrossQ's own
     assert ACHGNDynaTQC("MlpPolicy", "Pendulum-v1", world_model="dnn").gradient_steps == 1
@@ -83,7 +86,9 @@ def test_learns_imagines_and_save_load_is_exact(name, tmp_path):
     loaded.set_env(model.get_env())
     loaded.learn(100, reset_num_timesteps=False)  # and keeps learning
     assert loaded.num_timesteps == 350
-    assert any(not th.equal(a, b) for a, b in zip(state(loaded.policy).values(), state(model.policy).values()))
+    assert any(
+        not th.equal(a, b) for a, b in zip(state(loaded.policy).values(), state(model.policy).values(), strict=True)
+    )
 
 
 def test_an_archive_of_another_dyna_agent_is_refused_clearly(tmp_path):
@@ -146,10 +151,10 @@ def test_a_mixed_batch_through_crossq_equals_the_same_batch_built_by_hand():
         "log_ent_coef": model.log_ent_coef.detach().clone(),
         "n_updates": model._n_updates,
     }
-    np.random.seed(5)  # SB3's buffers sample with numpy's global generator
+    np.random.seed(5)  # noqa: NPY002 -- SB3's buffers sample with numpy's global generator
     mixed = crossq_update(model, start, MixedSampler(model.replay_buffer, model.imagined_buffer, 0.5, model.gamma))
 
-    np.random.seed(5)  # the same draws, in the sampler's order: the imagined half first, then the real half
+    np.random.seed(5)  # noqa: NPY002  the same draws, in the sampler's order: the imagined half first, then the real half
     imagined = model.imagined_buffer.sample(16)
     real = model.replay_buffer.sample(16)
     by_hand = ReplayBufferSamples(*(th.cat([r, i], 0) for r, i in zip(real[:5], imagined[:5], strict=True)))

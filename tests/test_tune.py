@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import functools
 import glob
-import inspect
 import os
 import pwd
 import shutil
@@ -135,8 +134,8 @@ def test_a_study_prunes_records_failures_and_writes_the_best(
             assert model.thresholds[switch] == pytest.approx(best.params[key], rel=1e-3)
         else:
             assert switch not in model.thresholds and key not in kwargs
-    dyna_keywords = set(inspect.signature(ACHGNDyna.__init__).parameters)
-    assert set(entry) - {"n_timesteps"} <= dyna_keywords
+    dyna_keywords = ACHGNDyna.keywords()
+    assert set(entry) - {"n_timesteps", "policy"} <= dyna_keywords
     assert read_world_model_kwargs(output / "best.yml") == {("pendulum", name): kwargs}
     for plot in ("optimization_history", "param_importances", "intermediate_values"):
         assert (output / f"{plot}.png").stat().st_size > 5000

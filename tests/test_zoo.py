@@ -17,16 +17,20 @@ from rl_zoo3 import exp_manager, get_saved_hyperparams
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER
 from rl_zoo3.utils import ALGOS
+from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import SAC
 
 from sb3_achgn import enjoy, train
-from sb3_achgn.dyna import ACHGNDyna
+from sb3_achgn.dyna import ACHGNDyna, ACHGNDynaTQC, DynaMixin
 from sb3_achgn.envs import SYSTEMS
 
 SEVEN = [spec.env_id for spec in SYSTEMS.values()]
 ENVS = [*SEVEN, "Pendulum-v1", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]
-ALGO_NAMES = ["sac", "achgn_dyna"]
-DYNA_KEYS = set(inspect.signature(ACHGNDyna.__init__).parameters) - set(inspect.signature(SAC.__init__).parameters)
+# Each Dyna agent's rl_zoo3 name and the model-free agent it is built on.
+BASES = {"achgn_dyna": "sac", "achgn_dyna_crossq": "crossq", "achgn_dyna_tqc": "tqc"}
+BASE_CLASSES = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}
+ALGO_NAMES = ["sac", "achgn_dyna", "crossq", "achgn_dyna_crossq", "tqc", "achgn_dyna_tqc"]
+DYNA_KEYS = DynaMixin.keywords() - {"_init_setup_model"}
 # rl_zoo3's own keys, which it removes before calling the constructor.
 ZOO_KEYS = {"n_timesteps", "policy"}
 # Tiny budgets on top of the YAML, as `--hyperparams` would give them; the world model refits once at step 32,
@@ -56,7 +60,13 @@ def entry(algo: str, env_id: str) -> dict:
 
 
 def tiny(algo: str) -> dict:
-    return TINY if algo == "achgn_dyna" else {"learning_starts": TINY["learning_starts"], "gradient_steps": 1}
+    return TINY if algo in BASES else {"learning_starts": TINY["learning_starts"], "gradient_steps": 1}
+
+
+def zoo_entry(algo: str, env_id: str) -> dict:
+    """rl_zoo3's own hyperparameters of ``algo`` for ``env_id``."""
+    with open(Path(exp_manager.__file__).parent / "hyperparams" / f"{algo}.yml") as file:
+        return yaml.safe_load(file)[env_id]
 
 
 def zoo_flags(log_folder: Path, n: int = 48, seed: int = 3) -> list[str]:
@@ -75,13 +85,29 @@ def test_configs_cover_exactly_the_required_envs(algo):
 
 
 @pytest.mark.parametrize("env_id", ["default", *ENVS])
-def test_sac_parts_agree_and_keys_are_constructor_arguments(env_id):
-    sac, dyna = entry("sac", env_id), entry("achgn_dyna", env_id)
-    assert {key: value for key, value in dyna.items() if key not in DYNA_KEYS} == sac
+@pytest.mark.parametrize("algo", list(BASES))
+def test_agent_parts_agree_and_keys_are_constructor_arguments(algo, env_id):
+    base, dyna = entry(BASES[algo], env_id), entry(algo, env_id)
+    assert {key: value for key, value in dyna.items() if key not in DYNA_KEYS} == base
     assert DYNA_KEYS & set(dyna) >= {"world_model", "world_model_kwargs", "real_ratio", "model_learning_starts"}
     assert isinstance(dyna["world_model_kwargs"], dict)  # a native mapping, not a string for eval
-    assert set(sac) - ZOO_KEYS <= set(inspect.signature(SAC.__init__).parameters)
-    assert set(dyna) - ZOO_KEYS <= set(inspect.signature(ACHGNDyna.__init__).parameters)
+    assert set(base) - ZOO_KEYS <= set(inspect.signature(BASE_CLASSES[BASES[algo]].__init__).parameters)
+    # the Dyna part is the same for every base agent
+    sac_dyna = entry("achgn_dyna", env_id)
+    assert {key: dyna[key] for key in DYNA_KEYS & set(dyna)} == {
+        key: sac_dyna[key] for key in DYNA_KEYS & set(sac_dyna)
+    }
+
+
+@pytest.mark.parametrize("algo", ["crossq", "tqc"])
+def test_crossq_and_tqc_entries_are_rl_zoo3s_own(algo):
+    config = load_config(algo)
+    # rl_zoo3's entry, with the agent's own 100 random steps written out (the file's default says 1000)
+    own = {**zoo_entry(algo, "default"), **zoo_entry(algo, "Pendulum-v1"), "learning_starts": 100}
+    assert config["Pendulum-v1"] == own
+    assert {key: value for key, value in config["default"].items() if key != "learning_starts"} == zoo_entry(
+        algo, "default"
+    )
 
 
 @pytest.mark.parametrize("algo", ALGO_NAMES)
@@ -89,11 +115,15 @@ def test_budgets_are_numbers_and_learning_starts_1000(algo):
     config = load_config(algo)
     for env_id, hyperparams in config.items():
         assert isinstance(hyperparams["n_timesteps"], float | int), env_id  # "1e5" without !!float is a string
-        starts = 250 if env_id == "Pendulum-v1" else 1000  # Pendulum-v1: its committed benchmark's settings
-        assert hyperparams["learning_starts"] == starts
-        assert hyperparams.get("model_learning_starts", starts) == starts
+        sac_family = algo in ("sac", "achgn_dyna")
+        if env_id != "Pendulum-v1":
+            assert hyperparams["learning_starts"] == hyperparams.get("model_learning_starts", 1000) == 1000, env_id
+        elif sac_family:  # Pendulum-v1: the committed SAC benchmark's settings
+            assert hyperparams["learning_starts"] == hyperparams.get("model_learning_starts", 250) == 250
+        else:  # rl_zoo3's Pendulum-v1 entry: the agent's own 100 random steps; the Dyna's first refit at 250
+            assert hyperparams["learning_starts"] == 100 and hyperparams.get("model_learning_starts", 250) == 250
     assert all(1e5 <= config[env_id]["n_timesteps"] <= 3e5 for env_id in SEVEN)
-    assert config["Pendulum-v1"]["n_timesteps"] == 5000
+    assert config["Pendulum-v1"]["n_timesteps"] == (5000 if algo in ("sac", "achgn_dyna") else 20_000)
 
 
 @pytest.mark.parametrize("env_id", ENVS)
@@ -108,16 +138,20 @@ def test_every_entry_builds_its_model_through_rl_zoo3_and_trains(algo, env_id, t
     assert type(model) is ALGOS[algo]
     expected = {**entry(algo, env_id), **tiny(algo)}
     for key, value in expected.items():
-        if key not in ZOO_KEYS | {"world_model"}:
-            assert getattr(model, key) == value, key
-    if algo == "achgn_dyna":
+        if key == "policy_kwargs":  # rl_zoo3 evaluates the string; the agent adds its own keys (use_sde)
+            built = {name: model.policy_kwargs[name] for name in eval(value)}
+            assert built == eval(value)
+        elif key not in ZOO_KEYS | {"world_model"}:
+            built = getattr(model, key)
+            assert (built(1.0) if callable(built) else built) == value, key  # rl_zoo3 makes rates schedules
+    if algo in BASES:
         assert model.world_model_name == expected["world_model"]
         config = model.world_model.config["kwargs"]
         built = config.get("member_kwargs", config)  # an ensemble's members carry the model's keywords
         assert {key: built[key] for key in expected["world_model_kwargs"]} == expected["world_model_kwargs"]
     manager.learn(model)
     assert model.num_timesteps == 40 and model._n_updates > 0
-    if algo == "achgn_dyna":  # the world model was refit (held out, early-stopped) and imagination ran
+    if algo in BASES:  # the world model was refit (held out, early-stopped) and imagination ran
         assert model.last_refit.steps >= 1 and model.world_model_trainer.total_steps >= 1
         assert model.last_imagination["imagined_transitions"] > 0
 
@@ -133,9 +167,11 @@ def test_command_line_translation():
     ]  # fmt: skip
     mine = ["--algo", "achgn_dyna", "--env", "Pendulum-v1", "-conf", "mine.yml"]
     assert train.zoo_argv(mine) == mine  # a user's config file wins; Gymnasium ids pass through
-    assert train.zoo_argv(["--algo", "tqc", "--env", "NotYetRegistered-v0"]) == [
-        "--algo", "tqc", "--env", "NotYetRegistered-v0",
-    ]  # fmt: skip
+    # an env our file does not list keeps rl_zoo3's own entry where rl_zoo3 has a file for the algorithm
+    assert train.zoo_argv(["--algo", "tqc", "--env", "HalfCheetah-v4"]) == ["--algo", "tqc", "--env", "HalfCheetah-v4"]
+    assert train.zoo_argv(["--algo", "tqc", "--env", "pendulum"])[:2] == ["--conf-file", str(train.config_file("tqc"))]
+    dyna = train.zoo_argv(["--algo", "achgn_dyna_tqc", "--env", "HalfCheetah-v4"])  # rl_zoo3 has none: our default
+    assert dyna[:2] == ["--conf-file", str(train.config_file("achgn_dyna_tqc"))]
 
 
 def test_optimize_sampler_is_registered_and_its_trials_convert_back():
@@ -150,6 +186,17 @@ def test_optimize_sampler_is_registered_and_its_trials_convert_back():
     assert HYPERPARAMS_CONVERTER["achgn_dyna"](raw) == sampled  # what loading a study's best trial gives
     model = ACHGNDyna("MlpPolicy", "pendulum", world_model="dnn", **sampled)
     assert model.real_ratio == 0.3 and model.rollout_horizon == 3 and model.gradient_steps == 2
+
+    assert exp_manager.HYPERPARAMS_SAMPLER["achgn_dyna_tqc"] is train.sample_achgn_dyna_tqc_params
+    raw_tqc = {**raw, "n_quantiles": 7, "top_quantiles_to_drop_per_net": 2}
+    sampled = train.sample_achgn_dyna_tqc_params(
+        optuna.trial.FixedTrial(raw_tqc), 1, 1, {"using_her_replay_buffer": False}
+    )
+    assert HYPERPARAMS_CONVERTER["achgn_dyna_tqc"](raw_tqc) == sampled
+    model = ACHGNDynaTQC("MlpPolicy", "pendulum", world_model="dnn", **sampled)
+    assert model.real_ratio == 0.3 and model.policy.critic.quantiles_total == 2 * 7
+    assert model.top_quantiles_to_drop_per_net == 2
+    assert "achgn_dyna_crossq" not in exp_manager.HYPERPARAMS_SAMPLER  # rl_zoo3 has no CrossQ sampler to extend
 
 
 def test_train_entry_point_saves_a_model_that_loads_and_seeds_reproduce(tmp_path, capsys):

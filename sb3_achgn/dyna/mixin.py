@@ -6,6 +6,7 @@ sb3-contrib's CrossQ and TQC (``ACHGNDynaCrossQ``, ``ACHGNDynaTQC``), each a cla
 
 from __future__ import annotations
 
+import inspect
 import io
 import json
 import math
@@ -238,6 +239,20 @@ class DynaMixin:
         super().__init__(policy, env, _init_setup_model=False, **agent_kwargs)
         if _init_setup_model:
             self._setup_model()
+
+    @classmethod
+    def keywords(cls) -> frozenset[str]:
+        """Every keyword the constructor takes by name: the mixin's and the base agent's (not ``policy``, ``env``).
+
+        ``inspect.signature(cls.__init__)`` shows only ``**kwargs`` for the thin subclasses; this walks the classes.
+        """
+        names: set[str] = set()
+        for klass in cls.__mro__:
+            if "__init__" in vars(klass) and klass is not object:
+                for parameter in inspect.signature(klass.__init__).parameters.values():
+                    if parameter.kind in (parameter.POSITIONAL_OR_KEYWORD, parameter.KEYWORD_ONLY):
+                        names.add(parameter.name)
+        return frozenset(names - {"self", "policy", "env"})
 
     def _check_keywords(self) -> None:
         """Refuse keywords that would silently do something else than asked, naming the fix."""

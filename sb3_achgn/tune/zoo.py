@@ -9,7 +9,6 @@ trains ACHGNDyna with the entry's other hyperparameters. The best trial is writt
 from __future__ import annotations
 
 import copy
-import inspect
 from pathlib import Path
 from typing import Any
 
@@ -65,7 +64,7 @@ def dyna_hyperparameters(entry: dict[str, Any]) -> dict[str, Any]:
     """The entry's ACHGNDyna keywords (not its budget, policy or world model), for ``--objective return``."""
     from sb3_achgn.dyna import ACHGNDyna
 
-    accepted = set(inspect.signature(ACHGNDyna.__init__).parameters) - {"self", "policy", "env"}
+    accepted = ACHGNDyna.keywords()
     hyperparameters = {key: value for key, value in entry.items() if key in accepted and key not in _ZOO_ONLY}
     written = [key for key, value in hyperparameters.items() if isinstance(value, str) and key.endswith("_kwargs")]
     if written:
