@@ -156,7 +156,7 @@ def test_checkpoints_take_each_seeds_last_evaluation_before_them():
     # Budget 400 steps: at 80 no evaluation yet; at 200 the evaluations of step 200; at 400 the last ones.
     assert sorted(row["returns"]) == [200, 400]
     assert row["returns"][200][0] == pytest.approx(30.0) and row["returns"][400][0] == pytest.approx(50.0)
-    assert "| sac | 30.0 ± " in rl.markdown_checkpoints([row])
+    assert "| SAC | 30.0 ± " in rl.markdown_checkpoints([row])
 
 
 def test_seeds_are_a_list_and_an_empty_benchmark_is_refused():
@@ -166,3 +166,56 @@ def test_seeds_are_a_list_and_an_empty_benchmark_is_refused():
     assert rl.preset_from_args(args).seeds == (3, 5)
     with pytest.raises(ValueError, match="nothing to run"):
         rl.preset_from_args(rl.build_parser().parse_args(["--preset", "smoke", "--algos", " "]))
+
+
+def test_crossq_and_tqc_specs_labels_and_bases():
+    assert rl.split_algo("crossq:achgn") == ("crossq", "achgn")
+    assert rl.split_algo("achgn") == rl.split_algo("sac:achgn") == ("sac", "achgn")
+    assert rl.split_algo("tqc") == ("tqc", None)
+    assert rl.parse_algo("tqc:dnn_residual[real_ratio=0.2]") == ("tqc:dnn_residual", {"real_ratio": 0.2})
+    assert rl.algo_label("crossq:achgn[real_ratio=0.2]") == "ACHGNDynaCrossQ-achgn[real_ratio=0.2]"
+    assert [rl.algo_label(a) for a in ("sac", "achgn", "crossq", "tqc:lnn")] == [
+        "SAC", "ACHGNDyna-achgn", "CrossQ", "ACHGNDynaTQC-lnn",
+    ]  # fmt: skip
+    keywords = frozenset({"real_ratio", "rollout_horizon"})
+    assert rl.base_of("crossq:achgn[gradient_steps=4,real_ratio=0.2]", keywords) == "crossq[gradient_steps=4]"
+    assert rl.base_of("dnn[rollout_horizon=5]", keywords) == "sac" and rl.base_of("tqc", keywords) is None
+    for bad in ("crossq:ppo", "ppo:achgn", "td3"):
+        with pytest.raises(ValueError, match="unknown algorithm"):
+            rl.parse_algo(bad)
+    with pytest.raises(ValueError, match="cannot read the algorithm 'crossq:'"):
+        rl.parse_algo("crossq:")
+
+
+def test_iqm_and_the_model_effect_by_hand():
+    runs = [
+        make_run("crossq", 0, [0, 1, 2], [0, 0]), make_run("crossq", 1, [600, 3, 100], [0, 0]),
+        make_run("crossq:dnn[real_ratio=0.2]", 0, [800, 900, 1000], [500, 900], ms=30.0),
+        make_run("crossq:dnn[real_ratio=0.2]", 1, [0, 800, 900], [0, 900], ms=30.0),
+        make_run("crossq[gradient_steps=2]", 0, [900, 900, 900], [0, 0]),  # not the Dyna's base: other updates
+    ]  # fmt: skip
+    rows = rl.summarize(runs, {"pendulum": 700.0}, last=2)
+    by_algo = {row["algo"]: row for row in rows}
+    # crossq's last two evaluations pooled: [1, 2, 3, 100]; the 25 %-trimmed mean drops 1 and 100
+    assert by_algo["crossq"]["final_return_iqm"] == pytest.approx(2.5)
+    effects = rl.model_effect(rows)
+    assert len(effects) == 1 and effects[0]["base"] == "crossq" and effects[0]["dyna"] == "crossq:dnn[real_ratio=0.2]"
+    assert effects[0]["dyna_steps"] == [100, 200] and effects[0]["base_steps"] == [None, None]
+    assert effects[0]["steps_ratio"] is None  # the base never reached the threshold
+    assert effects[0]["ms_ratio"] == pytest.approx(3.0)
+    reached = [make_run("crossq", 0, [0, 800], [0]), make_run("crossq:dnn", 0, [800, 800], [0])]
+    (effect,) = rl.model_effect(rl.summarize(reached, {"pendulum": 700.0}, last=1))
+    assert effect["steps_ratio"] == pytest.approx(0.5)  # 100 steps with the model against 200 without
+    assert "The world model's effect" in rl.markdown_summary(rows, "cmd", rl.machine_info())
+
+
+@pytest.mark.parametrize(("algo", "dyna"), [("crossq:dnn_residual", True), ("tqc", False)])
+def test_crossq_and_tqc_runs_build_their_agent(algo, dyna, tmp_path):
+    preset = rl.replace(
+        rl.PRESETS["smoke"], system_timesteps={"pendulum": 200}, eval_freq=200,
+        dyna_kwargs={**rl.PRESETS["smoke"].dyna_kwargs, "model_train_freq": 50},
+    )  # fmt: skip
+    summary = rl.run_one("pendulum", algo, 0, preset, tmp_path)
+    assert summary["timesteps"] == 200
+    assert (summary["world_model_failures"] == 0) is dyna  # only a Dyna agent has a world model
+    assert (summary["world_model_replay_mae"] is not None) is dyna

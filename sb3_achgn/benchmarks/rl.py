@@ -1,19 +1,22 @@
-"""``python -m sb3_achgn.benchmarks.rl``: plain SAC against ACHGNDyna with each world model (paper Figure 4, Table 4).
+"""``python -m sb3_achgn.benchmarks.rl``: model-free agents against their Dyna with each world model (paper Fig. 4).
 
 What it measures (docs/benchmarks.md, "Reinforcement-learning benchmark"): for every (system, algorithm, seed), the
 deterministic evaluation return every ``--eval-freq`` steps, every training episode's return, and the wall-clock
 per environment step (training only: the evaluations' time is measured and subtracted). Every algorithm gets
-the same SAC settings, the same budget and the same seeds; ``sac`` is SB3's SAC, any other name is ACHGNDyna with
-that world model. An algorithm may carry ACHGNDyna or SAC keywords in brackets, to compare variants:
-``achgn[rollout_horizon=5,real_ratio=0.25]`` or ``sac[gradient_steps=4]``.
+the same agent settings (``--sac-kwargs``: the updates per step above all), the same budget and the same seeds.
+``sac``, ``crossq`` and ``tqc`` are the model-free agents (SB3's SAC, sb3-contrib's CrossQ and TQC); a world-model
+name alone (``achgn``) is ACHGNDyna (SAC) with it, and ``crossq:achgn`` / ``tqc:dnn_residual`` the Dyna over
+CrossQ / TQC. An algorithm may carry agent or Dyna keywords in brackets, to compare variants:
+``achgn[rollout_horizon=5,real_ratio=0.25]``, ``sac[gradient_steps=4]`` or ``crossq:achgn[branches_per_step=50]``.
 
 Each run is its own process (``--jobs`` of them at a time, one torch thread each by default) and writes
 ``runs/<system>/<algo>/seed<k>.csv`` (rows ``eval`` and ``episode``: step, return, wall-clock) and, last,
 ``seed<k>.json`` (its settings and timings): a run with its JSON is finished and is skipped when the benchmark
 is started again, so a long benchmark resumes. The report (``summary.md`` / ``summary.json`` /
 ``summary.csv``) holds the global normalized regret (``regret``, below), the steps to reach each system's return
-threshold, the final returns and the milliseconds per environment step as a ratio to SAC's, with the command
-line and the machine; ``learning_curves.png`` draws the evaluation returns with 95% bands.
+threshold, the final returns (mean and IQM) and the milliseconds per environment step as a ratio to SAC's, with
+the command line and the machine, and first the model's effect: every Dyna algorithm beside its model-free base at
+the same agent keywords; ``learning_curves.png`` draws the evaluation returns with 95% bands.
 """
 
 from __future__ import annotations
@@ -46,6 +49,10 @@ from sb3_achgn.world_models import WORLD_MODELS
 #: Return thresholds for "steps to threshold" (override with ``--threshold system=value``), by short name or id.
 THRESHOLDS: dict[str, float] = {key: value for key, value in RETURN_THRESHOLDS.items() if "/" not in key}
 DYNA_MODELS = ("achgn", "achgn_star", "dnn", "lnn", "hgn")
+BASE_AGENTS = {"sac": "SAC", "crossq": "CrossQ", "tqc": "TQC"}
+"""The model-free agents, by their names here and their labels."""
+DYNA_AGENTS = {"sac": "ACHGNDyna", "crossq": "ACHGNDynaCrossQ", "tqc": "ACHGNDynaTQC"}
+"""The Dyna class over each of them (sb3_achgn.dyna)."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,8 @@ class RLPreset:
     systems: tuple[str, ...]
     """Systems (short names) or Gymnasium ids."""
     algos: tuple[str, ...]
-    """``sac`` and world-model names (ACHGNDyna), optionally with keywords in brackets."""
+    """``sac``/``crossq``/``tqc``, world-model names (ACHGNDyna) and ``crossq:<model>`` / ``tqc:<model>``, each
+    optionally with keywords in brackets."""
     seeds: tuple[int, ...]
     """One run per seed and (system, algorithm)."""
     timesteps: int
@@ -69,7 +77,7 @@ class RLPreset:
     max_episode_steps: int | None = None
     """Shorter episodes than the env's own (None: the env's)."""
     sac_kwargs: dict[str, Any] = field(default_factory=dict)
-    """SAC keywords shared by every algorithm (ACHGNDyna is SAC plus its own)."""
+    """Agent keywords shared by every algorithm (each Dyna agent is its base agent plus its own)."""
     dyna_kwargs: dict[str, Any] = field(default_factory=dict)
     """ACHGNDyna keywords for every Dyna algorithm."""
     system_timesteps: dict[str, int] = field(default_factory=dict)
@@ -109,14 +117,35 @@ PRESETS: dict[str, RLPreset] = {
 
 
 # -- one run ---------------------------------------------------------------------------------------------------
+def split_algo(name: str) -> tuple[str, str | None]:
+    """The base agent and the world model: ``"crossq:achgn"`` -> ``("crossq", "achgn")``, ``"achgn"`` ->
+    ``("sac", "achgn")``, ``"tqc"`` -> ``("tqc", None)``."""
+    base, sep, world = name.partition(":")
+    if not sep and base not in BASE_AGENTS:
+        base, world = "sac", name
+    if base not in BASE_AGENTS or (world and world not in WORLD_MODELS) or (sep and not world):
+        raise ValueError(
+            f"unknown algorithm {name!r}: use {', '.join(BASE_AGENTS)}, a world-model name ({', '.join(WORLD_MODELS)})"
+            " for ACHGNDyna, or crossq:<world model> / tqc:<world model>"
+        )
+    return base, world or None
+
+
+def algo_label(spec: str) -> str:
+    """A reader's name: ``"crossq:achgn[real_ratio=0.2]"`` -> ``"ACHGNDynaCrossQ-achgn[real_ratio=0.2]"``."""
+    name, _ = parse_algo(spec)
+    base, world = split_algo(name)
+    label = BASE_AGENTS[base] if world is None else f"{DYNA_AGENTS[base]}-{world}"
+    return label + (spec[spec.index("[") :].strip() if "[" in spec else "")
+
+
 def parse_algo(spec: str) -> tuple[str, dict[str, Any]]:
     """``"achgn[rollout_horizon=5]"`` -> ``("achgn", {"rollout_horizon": 5})``; values are Python literals."""
-    match = re.fullmatch(r"\s*([A-Za-z0-9_]+)\s*(?:\[(.*)\])?\s*", spec)
+    match = re.fullmatch(r"\s*([A-Za-z0-9_]+(?::[A-Za-z0-9_]+)?)\s*(?:\[(.*)\])?\s*", spec)
     if match is None:
         raise ValueError(f"cannot read the algorithm {spec!r}: write a name, optionally with name[key=value,...]")
     name, body = match.group(1), match.group(2)
-    if name != "sac" and name not in WORLD_MODELS:
-        raise ValueError(f"unknown algorithm {name!r}: use 'sac' or a world-model name ({', '.join(WORLD_MODELS)})")
+    split_algo(name)  # an unknown name fails here
     kwargs: dict[str, Any] = {}
     for item in filter(None, (part.strip() for part in (body or "").split(","))):
         key, sep, value = item.partition("=")
@@ -143,12 +172,13 @@ def run_one(
 ) -> dict[str, Any]:
     """Train one (system, algorithm, seed), writing its CSV and then its JSON; returns the JSON's content."""
     import torch as th
+    from sb3_contrib import TQC, CrossQ
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
 
-    from sb3_achgn.dyna import ACHGNDyna
+    from sb3_achgn import dyna as dyna_agents
 
     th.set_num_threads(torch_threads)
     env_id = resolve_env_id(system)
@@ -161,11 +191,14 @@ def run_one(
     kwargs: dict[str, Any] = {
         "learning_starts": preset.learning_starts, "gradient_steps": 1, **preset.sac_kwargs, "seed": seed
     }  # fmt: skip
-    if name == "sac":
-        model = SAC("MlpPolicy", env, device="cpu", **{**kwargs, **extra})
+    base, world = split_algo(name)
+    if world is None:
+        agent = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[base]
+        model = agent("MlpPolicy", env, device="cpu", **{**kwargs, **extra})
     else:
         dyna = {"model_learning_starts": preset.learning_starts, **preset.dyna_kwargs}
-        model = ACHGNDyna("MlpPolicy", env, device="cpu", world_model=name, **{**kwargs, **dyna, **extra})
+        agent = getattr(dyna_agents, DYNA_AGENTS[base])
+        model = agent("MlpPolicy", env, device="cpu", world_model=world, **{**kwargs, **dyna, **extra})
 
     timesteps = preset.steps_for(system)
     rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)
@@ -201,7 +234,7 @@ def run_one(
     recorder = Recorder()
     model.learn(timesteps, callback=recorder, progress_bar=progress)
     train_seconds = recorder.wall()
-    model_error = None if name == "sac" else replay_model_error(model, seed)
+    model_error = None if world is None else replay_model_error(model, seed)
     path = run_path(output, system, algo, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.with_suffix(".csv").open("w", newline="") as file:
@@ -341,6 +374,8 @@ def summarize(
     runs: list[Run], thresholds: dict[str, float], last: int = 3, regret: str = "global"
 ) -> list[dict[str, Any]]:
     """One row per (system, algorithm): regret, steps to threshold, final return and speed, over seeds."""
+    from scipy import stats
+
     groups: dict[tuple[str, str], list[Run]] = {}
     for run in runs:
         groups.setdefault((run.system, run.algo), []).append(run)
@@ -361,16 +396,82 @@ def summarize(
         ms = float(np.mean([r.ms_per_step for r in group]))
         regret_mean, regret_ci = mean_ci(regrets)
         final_mean, final_ci = mean_ci([final_return(r.eval_returns, last) for r in group])
+        # IQM (Agarwal et al. 2021): the 25 %-trimmed mean of the last evaluations of every seed, pooled
+        iqm = float(stats.trim_mean(np.concatenate([r.eval_returns[-last:] for r in group]), 0.25))
         rows.append({
             "system": system, "algo": algo, "seeds": len(group), "best_return": float(best),
             "regret": regret_mean, "regret_ci95": regret_ci, "regret_kind": regret,
-            "final_return": final_mean, "final_return_ci95": final_ci,
+            "final_return": final_mean, "final_return_ci95": final_ci, "final_return_iqm": iqm,
             "threshold": threshold, "steps_to_threshold": steps, "reached": len(reached),
             "median_steps_to_threshold": float(np.median(reached)) if len(reached) == len(group) else None,
             "ms_per_step": ms,
             "ms_per_step_vs_sac": ms / float(np.mean([r.ms_per_step for r in sac])) if sac else None,
         })  # fmt: skip
     return rows
+
+
+def base_of(spec: str, dyna_keywords: frozenset[str]) -> str | None:
+    """The model-free run a Dyna spec is compared with: its base agent with the same agent keywords (``None`` for a
+    model-free spec). ``"crossq:achgn[gradient_steps=4,real_ratio=0.2]"`` -> ``"crossq[gradient_steps=4]"``."""
+    name, extra = parse_algo(spec)
+    base, world = split_algo(name)
+    if world is None:
+        return None
+    agent = {key: value for key, value in extra.items() if key not in dyna_keywords}
+    return base + (f"[{','.join(f'{key}={value!r}' for key, value in agent.items())}]" if agent else "")
+
+
+def model_effect(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every Dyna row beside its model-free base (same system, same agent keywords) where both were run."""
+    from sb3_achgn.dyna import DynaMixin
+
+    dyna_keywords = DynaMixin.keywords()
+
+    def key(system: str, spec: str) -> tuple[str, str, str]:
+        name, extra = parse_algo(spec)  # specs that differ only in spacing or order are the same algorithm
+        return system, name, repr(sorted(extra.items()))
+
+    by_key = {key(row["system"], row["algo"]): row for row in rows}
+    effects = []
+    for row in rows:
+        base_spec = base_of(row["algo"], dyna_keywords)
+        base = by_key.get(key(row["system"], base_spec)) if base_spec is not None else None
+        if base is None:
+            continue
+        with_model, without = row["median_steps_to_threshold"], base["median_steps_to_threshold"]
+        effects.append({
+            "system": row["system"], "base": base["algo"], "dyna": row["algo"],
+            "base_steps": base["steps_to_threshold"], "dyna_steps": row["steps_to_threshold"],
+            "steps_ratio": with_model / without if with_model is not None and without else None,
+            "base_regret": (base["regret"], base["regret_ci95"]), "dyna_regret": (row["regret"], row["regret_ci95"]),
+            "base_iqm": base["final_return_iqm"], "dyna_iqm": row["final_return_iqm"],
+            "ms_ratio": row["ms_per_step"] / base["ms_per_step"],
+        })  # fmt: skip
+    return effects
+
+
+def markdown_model_effect(effects: list[dict[str, Any]]) -> str:
+    if not effects:
+        return ""
+    lines = [
+        "## The world model's effect (each Dyna agent beside its base agent, same agent keywords)", "",
+        "Steps ratio: median steps to threshold with the model over without (below 1: the model helps; — where a "
+        "seed did not reach it). Wall-clock ratio: ms per step with over without.", "",
+        "| system | base | with the world model | steps to threshold (base → Dyna) | steps ratio "
+        "| regret (base → Dyna) | final IQM (base → Dyna) | wall-clock ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for effect in effects:
+        base_steps, dyna_steps = (
+            ", ".join("—" if s is None else str(s) for s in effect[key]) for key in ("base_steps", "dyna_steps")
+        )
+        lines.append(
+            f"| {effect['system']} | {algo_label(effect['base'])} | {algo_label(effect['dyna'])} | {base_steps} → "
+            f"{dyna_steps} | {_ratio(effect['steps_ratio'])} | {effect['base_regret'][0]:.2f} ± "
+            f"{effect['base_regret'][1]:.2f} → {effect['dyna_regret'][0]:.2f} ± {effect['dyna_regret'][1]:.2f} | "
+            f"{effect['base_iqm']:.1f} → {effect['dyna_iqm']:.1f} | {_ratio(effect['ms_ratio'])} |"
+        )
+    return "\n".join(lines) + "\n\n"
 
 
 def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
@@ -392,18 +493,22 @@ def _ratio(value: float | None) -> str:
 def markdown_summary(rows: list[dict[str, Any]], command: str, machine: dict[str, Any]) -> str:
     kind = rows[0]["regret_kind"] if rows else "global"
     lines = [
-        "# RL benchmark: SAC against ACHGNDyna", "", f"Command: `{command}`", "", machine_line(machine), "",
+        "# RL benchmark: model-free agents against their Dyna", "", f"Command: `{command}`", "",
+        machine_line(machine), "", markdown_model_effect(model_effect(rows)) + "## Every algorithm", "",
         f"Regret: {kind} normalized regret (episodes of return lost; lower is better), mean ± 95% CI over seeds. "
         "Steps to threshold: the first evaluation at or above it, per seed (— not reached in the budget). "
+        "Final IQM: the interquartile mean of the last 3 evaluations of every seed, pooled. "
         "ms/step: training wall-clock per environment step (evaluations excluded), and its ratio to SAC's.", "",
-        "| system | algorithm | seeds | final return | regret | threshold | steps to threshold | ms/step | vs SAC |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| system | algorithm | seeds | final return | final IQM | regret | threshold | steps to threshold | ms/step "
+        "| vs SAC |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for row in rows:
         steps = ", ".join("—" if s is None else str(s) for s in row["steps_to_threshold"])
         lines.append(
-            f"| {row['system']} | {row['algo']} | {row['seeds']} | {row['final_return']:.1f} ± "
-            f"{row['final_return_ci95']:.1f} | {row['regret']:.2f} ± {row['regret_ci95']:.2f} | "
+            f"| {row['system']} | {algo_label(row['algo'])} | {row['seeds']} | {row['final_return']:.1f} ± "
+            f"{row['final_return_ci95']:.1f} | {row['final_return_iqm']:.1f} | {row['regret']:.2f} ± "
+            f"{row['regret_ci95']:.2f} | "
             f"{_number(row['threshold'], 0)} | {steps} | {row['ms_per_step']:.1f} | "
             f"{_ratio(row['ms_per_step_vs_sac'])} |"
         )
@@ -441,7 +546,7 @@ def markdown_checkpoints(rows: list[dict[str, Any]]) -> str:
         for row in group:
             cells = [row["returns"].get(step) for step in steps]
             text = ["—" if cell is None else f"{cell[0]:.1f} ± {cell[1]:.1f}" for cell in cells]
-            lines.append(f"| {row['algo']} | " + " | ".join(text) + " |")
+            lines.append(f"| {algo_label(row['algo'])} | " + " | ".join(text) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -460,9 +565,7 @@ def plot_learning_curves(runs: list[Run], thresholds: dict[str, float], path: Pa
             steps = group[0].eval_steps[:length]
             returns = np.stack([run.eval_returns[:length] for run in group])  # (seeds, evaluations)
             stats = np.array([mean_ci(column) for column in returns.T]).reshape(-1, 2)
-            name = parse_algo(algo)[0]
-            label = algo.replace("sac", "SAC", 1) if name == "sac" else f"ACHGNDyna-{algo}"
-            axis.plot(steps, stats[:, 0], "o-", ms=3, label=f"{label} ({len(group)} seeds)")
+            axis.plot(steps, stats[:, 0], "o-", ms=3, label=f"{algo_label(algo)} ({len(group)} seeds)")
             axis.fill_between(steps, stats[:, 0] - stats[:, 1], stats[:, 0] + stats[:, 1], alpha=0.2)
         if system in thresholds:
             axis.axhline(thresholds[system], color="gray", ls="--", lw=1, label="threshold")
@@ -485,7 +588,10 @@ def report(output: Path, thresholds: dict[str, float], command: str, regret: str
     machine = machine_info()
     checkpoints = checkpoint_returns(runs)
     markdown = markdown_summary(rows, command, machine) + markdown_checkpoints(checkpoints)
-    payload = {"command": command, "machine": machine, "rows": rows, "checkpoints": checkpoints}
+    payload = {
+        "command": command, "machine": machine, "model_effect": model_effect(rows), "rows": rows,
+        "checkpoints": checkpoints,
+    }  # fmt: skip
     write_report(output, "summary", payload, markdown)
     write_summary_csv(rows, output / "summary.csv")
     plot_learning_curves(runs, thresholds, output / "learning_curves.png")
@@ -513,7 +619,10 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     parser.add_argument("--systems", help="comma-separated short names or Gymnasium ids (default: the preset's)")
-    parser.add_argument("--algos", help="comma-separated: sac, achgn, achgn_star, dnn, lnn, hgn, name[key=value]")
+    parser.add_argument(
+        "--algos", help="comma-separated: sac, crossq, tqc, a world model (ACHGNDyna: achgn, dnn_residual, ...), "
+        "crossq:<model>, tqc:<model>, each optionally name[key=value,...]",
+    )  # fmt: skip
     parser.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
     parser.add_argument("--timesteps", type=int, help="steps per run on every system (replaces per-system budgets)")
     parser.add_argument(
@@ -524,8 +633,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--eval-episodes", type=int)
     parser.add_argument("--learning-starts", type=int)
     parser.add_argument("--max-episode-steps", type=int)
-    parser.add_argument("--sac-kwargs", type=json.loads, help="JSON dict of SAC keywords for every algorithm")
-    parser.add_argument("--dyna-kwargs", type=json.loads, help="JSON dict of ACHGNDyna keywords")
+    parser.add_argument(
+        "--sac-kwargs", type=json.loads, help="JSON dict of agent keywords for every algorithm (SAC, CrossQ, TQC)"
+    )
+    parser.add_argument("--dyna-kwargs", type=json.loads, help="JSON dict of Dyna keywords for every Dyna algorithm")
     parser.add_argument("--threshold", action="append", default=[], metavar="SYSTEM=VALUE")
     parser.add_argument("--regret", choices=("global", "local"), default="global")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
