@@ -1,6 +1,7 @@
 """Shared fixtures. Tests render headless through Mesa's EGL (set by sb3_achgn.envs when there is no display)."""
 
 import pytest
+import torch as th
 
 from sb3_achgn.data import Windows, generate_trajectories
 from sb3_achgn.envs import SYSTEMS
@@ -22,3 +23,13 @@ def windows() -> Windows:
 def val() -> Windows:
     """Held-out cartpole test windows (32 steps) from other trajectories."""
     return generate_trajectories("cartpole", 4, 64, seed=9).test_windows()
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a test module: its batches are tiny, and more intra-op threads only contend with
+    whatever else runs on the CPUs (a module uses it with ``pytestmark = pytest.mark.usefixtures("one_thread")``)."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)

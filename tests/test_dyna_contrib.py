@@ -18,12 +18,7 @@ SETTINGS = {**FAST, "ensemble_size": 2, "n_elites": 2, "world_model": "dnn_resid
 AGENT_SETTINGS = {"crossq": {}, "tqc": {"policy_kwargs": {"net_arch": [32, 32], "n_quantiles": 5}}}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make(name: str, env: str = "Pendulum-v1", **kwargs):

@@ -113,13 +113,7 @@ RK2_ERROR_BOUND = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The batches here are tiny: intra-op threads only contend with whatever else runs on the CPUs."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def lnn(name: str, **kwargs) -> LagrangianNetwork:
