@@ -45,7 +45,7 @@ def test_every_agent_carries_the_same_dyna_code():
     for cls in (ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC):
         assert cls.__mro__[1] is DynaMixin  # the mixin first, then the agent
         for method in ("train", "save", "_refit", "imagine", "_setup_model"):
-            assert getattr(cls, method) is getattr(DynaMixin, method) or method == "load"
+            assert getattr(cls, method) is getattr(DynaMixin, method)
     assert {"policy_delay", "world_model", "real_ratio", "learning_rate"} <= ACHGNDynaCrossQ.keywords()
     assert "top_quantiles_to_drop_per_net" in ACHGNDynaTQC.keywords() and "policy_delay" not in ACHGNDyna.keywords()
     assert "tau" not in DynaMixin.keywords() and "world_model" in DynaMixin.keywords()
