@@ -10,19 +10,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from matplotlib import colormaps
-from matplotlib.figure import Figure
+
+from sb3_achgn.utils.figures import subplots
 
 if TYPE_CHECKING:
     from sb3_achgn.world_models.diagnostics import EnergyRankCorrelation
-
-
-def subplots(*args: Any, figsize: tuple[float, float] | None = None, **kwargs: Any) -> tuple[Figure, Any]:
-    """``pyplot.subplots`` without pyplot: a Figure tied to no backend (``savefig`` works, nothing to close).
-
-    So importing the package in a notebook does not switch it off inline plotting, and no figure stays open.
-    """
-    figure = Figure(figsize=figsize)
-    return figure, figure.subplots(*args, **kwargs)
 
 
 def _positive(values: list[float | None]) -> np.ndarray:

@@ -37,13 +37,13 @@ from stable_baselines3 import SAC
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
-from sb3_achgn.benchmarks.plots import subplots
 from sb3_achgn.benchmarks.supervised import parse_models
 from sb3_achgn.benchmarks.supervised_results import fmt
 from sb3_achgn.data import TrajectoryDataset, Windows
-from sb3_achgn.data.preview import default_output
 from sb3_achgn.envs import make, resolve_env_id
 from sb3_achgn.envs.systems import find_system
+from sb3_achgn.utils.figures import subplots
+from sb3_achgn.utils.paths import default_output
 from sb3_achgn.world_models import (
     TrainerConfig,
     TrainingDivergedError,

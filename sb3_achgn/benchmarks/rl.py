@@ -40,10 +40,10 @@ from rich.markdown import Markdown
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
-from sb3_achgn.data.preview import default_output
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import SYSTEMS
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
+from sb3_achgn.utils.paths import default_output
 from sb3_achgn.world_models import WORLD_MODELS
 
 #: Return thresholds for "steps to threshold" (override with ``--threshold system=value``), by short name or id.
@@ -553,7 +553,7 @@ def markdown_checkpoints(rows: list[dict[str, Any]]) -> str:
 
 def plot_learning_curves(runs: list[Run], thresholds: dict[str, float], path: Path) -> Path:
     """Evaluation return against environment steps, mean and 95% band over seeds, one panel per system."""
-    from sb3_achgn.benchmarks.plots import subplots
+    from sb3_achgn.utils.figures import subplots
 
     systems = sorted({run.system for run in runs})
     figure, axes = subplots(1, len(systems), figsize=(5 * len(systems), 3.8), squeeze=False)

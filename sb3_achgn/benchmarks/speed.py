@@ -45,7 +45,8 @@ from sb3_achgn.benchmarks.world_model_speed import (
     world_model_markdown,
 )
 from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loop
-from sb3_achgn.data.preview import default_output, parse_systems
+from sb3_achgn.envs.registration import parse_systems
+from sb3_achgn.utils.paths import default_output
 
 SECTIONS = ("world_model", "ensemble", "dyna", "data")
 """The report's sections, in order; ``--only`` picks one."""

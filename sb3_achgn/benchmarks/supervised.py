@@ -45,8 +45,9 @@ from sb3_achgn.benchmarks.supervised_results import (
     read_results,
 )
 from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
-from sb3_achgn.data.preview import default_output, parse_systems
+from sb3_achgn.envs.registration import parse_systems
 from sb3_achgn.envs.systems import find_system
+from sb3_achgn.utils.paths import default_output
 from sb3_achgn.world_models import (
     PAPER_MODELS,
     REGULARIZED_MODELS,

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -17,21 +16,11 @@ from rich.console import Console
 from rich.table import Table
 from tqdm.auto import tqdm
 
-from sb3_achgn.benchmarks.plots import subplots
 from sb3_achgn.data.dataset import TrajectoryDataset
 from sb3_achgn.data.generate import generate_trajectories
-from sb3_achgn.envs import SYSTEMS, get_physics_spec, make
-
-
-def parse_systems(text: str) -> list[str]:
-    """``"all"`` or a comma-separated list of short names or ids; unknown names raise with the valid ones."""
-    if text.strip().lower() == "all":
-        return list(SYSTEMS)
-    return [get_physics_spec(name).name for name in text.split(",") if name.strip()]
-
-
-def default_output(prefix: str) -> Path:
-    return Path("runs") / f"{prefix}-{datetime.now():%Y%m%d-%H%M%S}"
+from sb3_achgn.envs import get_physics_spec, make, parse_systems
+from sb3_achgn.utils.figures import subplots
+from sb3_achgn.utils.paths import default_output
 
 
 def draw(dataset: TrajectoryDataset, path: Path, trajectory: int = 0) -> Path:

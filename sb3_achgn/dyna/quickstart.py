@@ -23,10 +23,10 @@ from stable_baselines3.common.callbacks import EvalCallback, StopTrainingOnRewar
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_achgn.data.preview import default_output
 from sb3_achgn.dyna.dyna import ACHGNDyna
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
+from sb3_achgn.utils.paths import default_output
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 REFERENCES = (RESULTS / "rl-pendulum-v1-mbpo" / "summary.json", RESULTS / "rl-pendulum-v1-sac" / "summary.json")

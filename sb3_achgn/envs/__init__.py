@@ -5,7 +5,7 @@ Importing this package registers ``sb3_achgn/Pendulum-v0``, ``sb3_achgn/Reacher-
 """
 
 from sb3_achgn.envs.control_env import ASSETS, ControlSystemEnv, make
-from sb3_achgn.envs.registration import register_systems, resolve_env_id
+from sb3_achgn.envs.registration import parse_systems, register_systems, resolve_env_id
 from sb3_achgn.envs.rewards import swing_up_reward, tolerance
 from sb3_achgn.envs.systems import SYSTEMS, ObsEntry, PhysicsSpec, UnknownEnvironmentError, get_physics_spec
 
@@ -20,6 +20,7 @@ __all__ = [
     "UnknownEnvironmentError",
     "get_physics_spec",
     "make",
+    "parse_systems",
     "register_systems",
     "resolve_env_id",
     "swing_up_reward",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from sb3_achgn.envs.systems import SYSTEMS, UnknownEnvironmentError, find_system, valid_names
+from sb3_achgn.envs.systems import SYSTEMS, UnknownEnvironmentError, find_system, get_physics_spec, valid_names
 
 ENTRY_POINT = "sb3_achgn.envs.control_env:ControlSystemEnv"
 
@@ -36,3 +36,11 @@ def resolve_env_id(name: str) -> str:
         f"Unknown environment {name!r}. The seven systems are: {valid_names()}; "
         "any other registered Gymnasium id (such as Pendulum-v1) is accepted as well."
     )
+
+
+def parse_systems(text: str) -> list[str]:
+    """``"all"`` or a comma-separated list of short names or ids of the seven systems, as short names; unknown
+    names raise :class:`UnknownEnvironmentError` with the valid ones."""
+    if text.strip().lower() == "all":
+        return list(SYSTEMS)
+    return [get_physics_spec(name).name for name in text.split(",") if name.strip()]

@@ -37,7 +37,6 @@ from rich.console import Console
 
 from sb3_achgn.benchmarks.common import command_line
 from sb3_achgn.benchmarks.supervised import field_docs
-from sb3_achgn.data.preview import default_output
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import UnknownEnvironmentError, get_physics_spec
 from sb3_achgn.tune.objectives import MAE_PRESETS, RETURN_PRESETS, MAEObjective, ReturnObjective
@@ -45,6 +44,7 @@ from sb3_achgn.tune.report import best_table, best_trial, best_yaml, env_label, 
 from sb3_achgn.tune.search_space import SearchSpace, parse_constraints
 from sb3_achgn.tune.storage import StorageError, open_storage, storage_label
 from sb3_achgn.tune.zoo import ZOO_CONFIG, ZooConfigError, base_world_model_kwargs, dyna_hyperparameters, read_entry
+from sb3_achgn.utils.paths import default_output
 
 OBJECTIVES = {"mae": "validation MAE", "return": "evaluation return"}
 _FIELD_TYPES = {
