@@ -49,7 +49,10 @@ def test_learns_on_our_systems_and_gymnasium_tasks(env, reward_source, terminati
     assert any(not th.equal(a, b) for a, b in zip(before, model.world_model.parameters(), strict=True))
     refit = model.last_refit
     assert refit.best_val_mae <= refit.initial_val_mae and refit.n_holdout >= 2  # held-out, early-stopped refits
-    assert 0.0 <= model.last_imagination["dropped_fraction"] <= 1.0
+    # One imagined step per branch: every branch is either kept or counted as dropped, and what is kept is finite.
+    rollout = model.imagine(64, horizon=1)
+    assert len(rollout) + rollout.dropped + rollout.uncertain == rollout.n_branches == 64
+    assert th.isfinite(rollout.next_observations).all() and th.isfinite(rollout.rewards).all()
 
 
 @pytest.mark.parametrize("world_model", ["achgn", "achgn_star", "hgn", "inp_hgn", "dnn", "lnn", "achgn_all"])

@@ -1,8 +1,10 @@
 """Model-based RL with SB3: the Dyna agents, imagination through a world model, windows from replay buffers."""
 
+from sb3_achgn.dyna.archive import WorldModelMismatchError
 from sb3_achgn.dyna.dyna import ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC
 from sb3_achgn.dyna.imagination import ImaginedRollout, MixedSampler, ModelEnv
-from sb3_achgn.dyna.mixin import DynaMixin, WorldModelMismatchError, horizon_at
+from sb3_achgn.dyna.keywords import horizon_at
+from sb3_achgn.dyna.mixin import DynaMixin
 from sb3_achgn.dyna.windows import sample_buffer_windows, sample_refit_windows, valid_window_starts
 
 __all__ = [

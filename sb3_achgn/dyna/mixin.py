@@ -7,31 +7,29 @@ sb3-contrib's CrossQ and TQC (``ACHGNDynaCrossQ``, ``ACHGNDynaTQC``), each a cla
 from __future__ import annotations
 
 import inspect
-import io
-import json
-import math
-import pathlib
-import zipfile
-from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.save_util import recursive_getattr
 from stable_baselines3.common.type_aliases import MaybeCallback
 from torch.nn import functional as F
 
 from sb3_achgn.data.dataset import Windows
+from sb3_achgn.dyna.archive import DynaArchiveMixin
+from sb3_achgn.dyna.branching import BranchingMixin
 from sb3_achgn.dyna.imagination import (
-    ImaginedRollout,
     MixedSampler,
     ModelEnv,
     RewardHead,
     TerminationHead,
     TransitionFn,
-    extend_buffer,
+)
+from sb3_achgn.dyna.keywords import (
+    HorizonSchedule,
+    check_dyna_keywords,
+    largest_horizon,
 )
 from sb3_achgn.dyna.windows import sample_refit_windows
 from sb3_achgn.envs.registration import resolve_env_id
@@ -48,66 +46,11 @@ from sb3_achgn.world_models import (
 )
 
 SelfDyna = TypeVar("SelfDyna", bound="DynaMixin")
-HorizonSchedule = int | Sequence[int] | Callable[[float], int]
-"""An int; MBPO's ``[start, end, h_min, h_max]`` (h_min until ``start`` environment steps, then linear to h_max at
-``end``); or a function of the remaining progress (1 -> 0), as SB3's schedules are."""
-
-
 MODEL_MAX_HOLDOUT = 1000
 """The most held-out windows of a refit (MBPO holds out at most 5000 transitions)."""
 
 
-class WorldModelMismatchError(ValueError):
-    """An archive whose world model is not the one asked for, or an archive of another algorithm."""
-
-
-def horizon_at(schedule: HorizonSchedule, num_timesteps: int, progress_remaining: float) -> int:
-    """The rollout horizon a schedule gives now (see :data:`HorizonSchedule`)."""
-    if callable(schedule):
-        horizon = int(schedule(progress_remaining))
-    elif isinstance(schedule, int | np.integer):
-        horizon = int(schedule)
-    else:
-        start, end, h_min, h_max = schedule
-        fraction = min(max((num_timesteps - start) / max(end - start, 1), 0.0), 1.0)
-        horizon = int(h_min + fraction * (h_max - h_min))
-    if horizon < 1:
-        raise ValueError(f"the rollout-horizon schedule gave {horizon}; it must give at least 1")
-    return horizon
-
-
-def largest_horizon(schedule: HorizonSchedule) -> int:
-    """The longest horizon a schedule gives (a callable: over 101 points of the progress), to size the buffer."""
-    if callable(schedule):
-        return max(horizon_at(schedule, 0, progress) for progress in np.linspace(1.0, 0.0, 101))
-    if isinstance(schedule, int | np.integer):
-        return int(schedule)
-    return int(schedule[3])
-
-
-def check_horizon_schedule(schedule: Any) -> None:
-    """Refuse a horizon that is not an int >= 1, a ``[start, end, h_min, h_max]`` or a callable."""
-    if callable(schedule):
-        return
-    if isinstance(schedule, int | np.integer) and not isinstance(schedule, bool):
-        if schedule < 1:
-            raise ValueError(f"rollout_horizon must be at least 1, got {schedule}")
-        return
-    if isinstance(schedule, Sequence) and len(schedule) == 4 and all(isinstance(v, int | np.integer) for v in schedule):
-        start, end, h_min, h_max = schedule
-        if not (0 <= start <= end and 1 <= h_min <= h_max):
-            raise ValueError(
-                f"rollout_horizon [start, end, h_min, h_max] needs 0 <= start <= end and 1 <= h_min <= h_max, "
-                f"got {list(schedule)}"
-            )
-        return
-    raise ValueError(
-        f"rollout_horizon must be an int >= 1, MBPO's [start, end, h_min, h_max] (environment steps, horizons) or "
-        f"a function of the remaining progress; got {schedule!r}"
-    )
-
-
-class DynaMixin:
+class DynaMixin(BranchingMixin, DynaArchiveMixin):
     """Dyna for an SB3 off-policy agent of the SAC family (MBPO: Janner et al. 2019, "When to trust your model").
 
     Put it before the agent's class, ``class MyDyna(DynaMixin, SAC)``: every keyword below is the mixin's, every
@@ -222,7 +165,7 @@ class DynaMixin:
         self.rollout_horizon, self.max_disagreement = rollout_horizon, max_disagreement
         self.imagined_buffer_steps, self.real_ratio, self.clip_sigma = imagined_buffer_steps, real_ratio, clip_sigma
         self.reward_fn, self.termination_fn = reward_fn, termination_fn
-        self._check_keywords()
+        check_dyna_keywords(self)
         self.world_model_failures = 0
         self._last_model_train: int | None = None  # no refit yet: the first is due at model_learning_starts
         self._last_rollout = 0
@@ -253,41 +196,6 @@ class DynaMixin:
                     if parameter.kind in (parameter.POSITIONAL_OR_KEYWORD, parameter.KEYWORD_ONLY):
                         names.add(parameter.name)
         return frozenset(names - {"self", "policy", "env"})
-
-    def _check_keywords(self) -> None:
-        """Refuse keywords that would silently do something else than asked, naming the fix."""
-        at_least_one = {
-            "model_train_freq": self.model_train_freq, "model_gradient_steps": self.model_gradient_steps,
-            "model_batch_size": self.model_batch_size, "model_window": self.model_window,
-            "model_eval_every": self.model_eval_every, "model_max_windows": self.model_max_windows,
-            "rollout_freq": self.rollout_freq, "branches_per_step": self.branches_per_step,
-            "imagined_buffer_steps": self.imagined_buffer_steps, "ensemble_size": self.ensemble_size,
-        }  # fmt: skip
-        for name, value in at_least_one.items():
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
-        for name, value in {
-            "model_learning_starts": self.model_learning_starts,
-            "model_patience": self.model_patience,
-        }.items():
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-                raise ValueError(f"{name} must be an integer of at least 0, got {value!r}")
-        if not 1 <= self.n_elites <= self.ensemble_size:
-            raise ValueError(f"n_elites must be in [1, ensemble_size={self.ensemble_size}], got {self.n_elites}")
-        if self.world_model_class is not None and self.ensemble_size > 1:
-            raise ValueError(
-                f"an ensemble is built from a registered world model name, not the class {self.world_model_name}: "
-                "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
-            )
-        if not 0.0 <= self.real_ratio <= 1.0:
-            raise ValueError(f"real_ratio must be in [0, 1], got {self.real_ratio}")
-        if not 0.0 < self.model_holdout_fraction < 1.0:
-            raise ValueError(f"model_holdout_fraction must be in (0, 1), got {self.model_holdout_fraction}")
-        if not (isinstance(self.clip_sigma, int | float) and self.clip_sigma > 0 and math.isfinite(self.clip_sigma)):
-            raise ValueError(f"clip_sigma must be a positive number of standard deviations, got {self.clip_sigma!r}")
-        if self.max_disagreement is not None and not self.max_disagreement > 0:
-            raise ValueError(f"max_disagreement must be positive (or None: never stop), got {self.max_disagreement}")
-        check_horizon_schedule(self.rollout_horizon)
 
     # -- set-up --------------------------------------------------------------------------------------------------
     def _env_attr(self, name: str) -> Any:
@@ -482,170 +390,4 @@ class DynaMixin:
             loss.backward()
             self.heads_optimizer.step()
 
-    def _imagination_policy(self, obs: th.Tensor) -> th.Tensor:
-        """The current stochastic actor, on observations as the actor sees them (normalized under VecNormalize).
-
-        In evaluation mode, as when it acts in the env: imagination leaves batch-normalization statistics alone.
-        """
-        self.policy.set_training_mode(False)
-        if self._vec_normalize_env is not None:
-            normalized = self._vec_normalize_env.normalize_obs(obs.cpu().numpy())
-            obs = th.as_tensor(normalized, device=self.device)
-        action, _ = self.actor.action_log_prob(obs.float())
-        return action
-
-    def imagine(self, n_branches: int, horizon: int | None = None) -> ImaginedRollout:
-        """``n_branches`` imagined rollouts from real states of the replay buffer (not stored)."""
-        horizon = horizon or horizon_at(self.rollout_horizon, self.num_timesteps, self._current_progress_remaining)
-        index = self._model_rng.integers(self.replay_buffer.size(), size=n_branches)
-        env_index = self._model_rng.integers(self.replay_buffer.n_envs, size=n_branches)
-        observations = self.replay_buffer.observations[index, env_index]  # (n_branches, obs_dim), raw
-        obs = th.as_tensor(observations, device=self.device)
-        return self.model_env.rollout(obs, self._imagination_policy, horizon, self.max_disagreement)
-
-    def _rollout(self, n_branches: int) -> None:
-        """Refresh the imagined buffer with ``n_branches`` new branches, in chunks that bound the memory."""
-        horizon = horizon_at(self.rollout_horizon, self.num_timesteps, self._current_progress_remaining)
-        counts = {"kept": 0, "dropped": 0, "uncertain": 0}
-        spreads = []
-        for start in range(0, n_branches, 10_000):
-            rollout = self.imagine(min(10_000, n_branches - start), horizon)
-            extend_buffer(self.imagined_buffer, rollout)
-            counts["kept"] += len(rollout)
-            counts["dropped"] += rollout.dropped
-            counts["uncertain"] += rollout.uncertain
-            spreads.append(rollout.mean_disagreement)
-        attempted = max(1, sum(counts.values()))
-        stats = {
-            "imagined_transitions": counts["kept"], "mean_length": counts["kept"] / max(1, n_branches),
-            "horizon": horizon, "dropped_fraction": counts["dropped"] / attempted,
-            "uncertain_fraction": counts["uncertain"] / attempted, "imagined_buffer_size": self.imagined_buffer.size(),
-        }  # fmt: skip
-        if isinstance(self.world_model, WorldModelEnsemble):
-            stats["disagreement"] = float(np.nanmean(spreads)) if counts["kept"] else math.nan
-        self.last_imagination = stats
-        for key, value in stats.items():
-            self.logger.record(f"dyna/{key}", value)
-
-    def _to_env_action(self, action: th.Tensor) -> th.Tensor:
-        """Actions in [-1, 1] (the buffer's) to the env's units, in torch (``policy.unscale_action``)."""
-        low = th.as_tensor(self.action_space.low, dtype=action.dtype, device=action.device)
-        high = th.as_tensor(self.action_space.high, dtype=action.dtype, device=action.device)
-        return low + 0.5 * (action + 1.0) * (high - low)
-
-    def _imagined_reward(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        if self.reward_source == "learned":
-            return self.reward_head(obs.float(), action.float(), next_obs.float())
-        env_action = self._to_env_action(action)
-        if self.reward_source == "env":
-            return self._physics_spec.reward(obs.double(), env_action.double(), next_obs.double()).float()
-        reward_fn = self.reward_fn if self.reward_source == "reward_fn" else self._task.reward
-        return th.as_tensor(reward_fn(obs, env_action, next_obs), dtype=th.float32)
-
-    def _imagined_done(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        source = self.termination_source
-        if source in ("termination_fn", "closed_form"):
-            function = self.termination_fn if source == "termination_fn" else self._task.termination
-            return th.as_tensor(function(obs, self._to_env_action(action), next_obs), dtype=th.float32)
-        if source == "learned":
-            return (self.termination_head(next_obs.float()) > 0).float()
-        return th.zeros(len(obs), device=obs.device)
-
-    # -- save / load ---------------------------------------------------------------------------------------------
-    def _excluded_save_params(self) -> list[str]:
-        return [
-            *super()._excluded_save_params(),
-            "world_model", "world_model_trainer", "reward_head", "termination_head", "heads_optimizer",
-            "imagined_buffer", "model_env", "_model_rng", "_elite_generator", "_physics_spec", "_task",
-        ]  # fmt: skip
-
-    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None) -> None:
-        """SB3's archive, which the base agent's ``load`` (``SAC.load``, ``CrossQ.load``) reads too, and the model.
-
-        The world model, its optimizer and the learned heads go into ``achgn_dyna_world_model.pt`` inside the zip,
-        not among SB3's ``.pth`` parameters: SB3's loader ignores that member, so the plain agent (rl_zoo3's
-        ``enjoy --algo sac``, a deployment) can load a Dyna agent's actor and critics.
-        """
-        super().save(path, exclude=exclude, include=include)
-        buffer = io.BytesIO()
-        th.save({name: recursive_getattr(self, name).state_dict() for name in WORLD_MODEL_STATE}, buffer)
-        target = _zip_path(path, "w") if isinstance(path, str | pathlib.Path) else path
-        if not isinstance(target, pathlib.Path):
-            target.seek(0)
-        with zipfile.ZipFile(target, "a") as archive:
-            archive.writestr(WORLD_MODEL_MEMBER, buffer.getvalue())
-
-    @classmethod
-    def load(  # type: ignore[override]
-        cls, path: str | pathlib.Path | io.BufferedIOBase, env: Any = None, device: th.device | str = "auto", **kwargs
-    ) -> Any:
-        """SB3's ``load``, with its world model rebuilt from the archive alone (``env`` is optional).
-
-        Raises :class:`WorldModelMismatchError` for an archive of another algorithm (plain SAC, or another Dyna
-        agent: an ACHGNDyna archive read by ``ACHGNDynaCrossQ``) and when asked for another world model than the
-        archive's.
-        """
-        source = _zip_path(path, "r") if isinstance(path, str | pathlib.Path) else path
-        if not isinstance(source, pathlib.Path):
-            source.seek(0)
-        with zipfile.ZipFile(source) as archive:
-            names = archive.namelist()
-            state_bytes = archive.read(WORLD_MODEL_MEMBER) if WORLD_MODEL_MEMBER in names else None
-            # SB3's "data" member, as JSON only (its cloudpickled values are left for `super().load` to read)
-            data = json.loads(archive.read("data")) if "data" in names else {}
-        if "_model_setting" not in data or state_bytes is None:
-            algorithm = data.get("policy_class", {}).get(":type:", "unknown") if data else "no data"
-            raise WorldModelMismatchError(
-                f"{path} is not an archive of a Dyna agent (it holds no world model; policy: {algorithm}): load it "
-                f"with its own class (stable_baselines3.SAC.load, sb3_contrib.CrossQ.load, ...), or train a "
-                f"{cls.__name__}"
-            )
-        saved_by = data.get("dyna_agent", "ACHGNDyna")  # archives from before the mixin are ACHGNDyna's
-        if saved_by != cls.__name__:
-            raise WorldModelMismatchError(
-                f"{path} was saved by {saved_by}, not {cls.__name__}: load it with {saved_by}.load (its actor and "
-                "critics are another agent's)"
-            )
-        asked = kwargs.pop("world_model", None)
-        if asked is not None:
-            name = asked if isinstance(asked, str) else asked.__name__
-            if data.get("world_model_name") != name:
-                raise WorldModelMismatchError(
-                    f"{path} holds a {cls.__name__} with world model {data.get('world_model_name')!r}, not {name!r}; "
-                    "load it without world_model= (or with the same one), or train a new agent"
-                )
-        if not isinstance(source, pathlib.Path):
-            source.seek(0)
-        model = super().load(  # type: ignore[misc]
-            source, env=env, device=device, **kwargs
-        )
-        state = th.load(io.BytesIO(state_bytes), map_location=model.device, weights_only=True)
-        for name in WORLD_MODEL_STATE:
-            try:
-                recursive_getattr(model, name).load_state_dict(state[name])
-            except (KeyError, RuntimeError, ValueError) as error:
-                raise WorldModelMismatchError(
-                    f"{path}: the saved {name} does not fit the {data.get('world_model_name')!r} world model its "
-                    f"settings rebuild ({error}); it was saved by another version of sb3-achgn: train a new agent"
-                ) from error
-        return model
-
-
-WORLD_MODEL_MEMBER = "achgn_dyna_world_model.pt"
-"""The zip member holding the world model's state (not a ``.pth``: SB3's loader takes every ``.pth`` for its own)."""
-WORLD_MODEL_STATE = (
-    "world_model",
-    "world_model_trainer.optimizer",
-    "reward_head",
-    "termination_head",
-    "heads_optimizer",
-)
-"""What that member holds: the attributes whose ``state_dict`` it stores."""
-
-
-def _zip_path(path: str | pathlib.Path, mode: str) -> pathlib.Path:
-    """The file SB3's ``save`` writes (``.zip`` added where the name has no suffix) or ``load`` reads."""
-    path = pathlib.Path(path)
-    if mode == "w":
-        return path if path.suffix else path.with_suffix(".zip")
-    return path if path.exists() or path.suffix == ".zip" else path.with_suffix(".zip")
+    # save / load: DynaArchiveMixin (archive.py); imagination: BranchingMixin (branching.py)

@@ -1,0 +1,95 @@
+"""The Dyna keywords that need more than a type: the rollout-horizon schedule, and the checks run at construction."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+HorizonSchedule = int | Sequence[int] | Callable[[float], int]
+"""An int; MBPO's ``[start, end, h_min, h_max]`` (h_min until ``start`` environment steps, then linear to h_max at
+``end``); or a function of the remaining progress (1 -> 0), as SB3's schedules are."""
+
+
+def horizon_at(schedule: HorizonSchedule, num_timesteps: int, progress_remaining: float) -> int:
+    """The rollout horizon a schedule gives now (see :data:`HorizonSchedule`)."""
+    if callable(schedule):
+        horizon = int(schedule(progress_remaining))
+    elif isinstance(schedule, int | np.integer):
+        horizon = int(schedule)
+    else:
+        start, end, h_min, h_max = schedule
+        fraction = min(max((num_timesteps - start) / max(end - start, 1), 0.0), 1.0)
+        horizon = int(h_min + fraction * (h_max - h_min))
+    if horizon < 1:
+        raise ValueError(f"the rollout-horizon schedule gave {horizon}; it must give at least 1")
+    return horizon
+
+
+def largest_horizon(schedule: HorizonSchedule) -> int:
+    """The longest horizon a schedule gives (a callable: over 101 points of the progress), to size the buffer."""
+    if callable(schedule):
+        return max(horizon_at(schedule, 0, progress) for progress in np.linspace(1.0, 0.0, 101))
+    if isinstance(schedule, int | np.integer):
+        return int(schedule)
+    return int(schedule[3])
+
+
+def check_horizon_schedule(schedule: Any) -> None:
+    """Refuse a horizon that is not an int >= 1, a ``[start, end, h_min, h_max]`` or a callable."""
+    if callable(schedule):
+        return
+    if isinstance(schedule, int | np.integer) and not isinstance(schedule, bool):
+        if schedule < 1:
+            raise ValueError(f"rollout_horizon must be at least 1, got {schedule}")
+        return
+    if isinstance(schedule, Sequence) and len(schedule) == 4 and all(isinstance(v, int | np.integer) for v in schedule):
+        start, end, h_min, h_max = schedule
+        if not (0 <= start <= end and 1 <= h_min <= h_max):
+            raise ValueError(
+                f"rollout_horizon [start, end, h_min, h_max] needs 0 <= start <= end and 1 <= h_min <= h_max, "
+                f"got {list(schedule)}"
+            )
+        return
+    raise ValueError(
+        f"rollout_horizon must be an int >= 1, MBPO's [start, end, h_min, h_max] (environment steps, horizons) or "
+        f"a function of the remaining progress; got {schedule!r}"
+    )
+
+
+def check_dyna_keywords(agent: Any) -> None:
+    """Refuse a Dyna agent's keywords that would silently do something else than asked, naming the fix."""
+    at_least_one = {
+        "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
+        "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
+        "model_eval_every": agent.model_eval_every, "model_max_windows": agent.model_max_windows,
+        "rollout_freq": agent.rollout_freq, "branches_per_step": agent.branches_per_step,
+        "imagined_buffer_steps": agent.imagined_buffer_steps, "ensemble_size": agent.ensemble_size,
+    }  # fmt: skip
+    for name, value in at_least_one.items():
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
+    for name, value in {
+        "model_learning_starts": agent.model_learning_starts,
+        "model_patience": agent.model_patience,
+    }.items():
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+            raise ValueError(f"{name} must be an integer of at least 0, got {value!r}")
+    if not 1 <= agent.n_elites <= agent.ensemble_size:
+        raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
+    if agent.world_model_class is not None and agent.ensemble_size > 1:
+        raise ValueError(
+            f"an ensemble is built from a registered world model name, not the class {agent.world_model_name}: "
+            "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
+        )
+    if not 0.0 <= agent.real_ratio <= 1.0:
+        raise ValueError(f"real_ratio must be in [0, 1], got {agent.real_ratio}")
+    if not 0.0 < agent.model_holdout_fraction < 1.0:
+        raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
+    if not (isinstance(agent.clip_sigma, int | float) and agent.clip_sigma > 0 and math.isfinite(agent.clip_sigma)):
+        raise ValueError(f"clip_sigma must be a positive number of standard deviations, got {agent.clip_sigma!r}")
+    if agent.max_disagreement is not None and not agent.max_disagreement > 0:
+        raise ValueError(f"max_disagreement must be positive (or None: never stop), got {agent.max_disagreement}")
+    check_horizon_schedule(agent.rollout_horizon)
