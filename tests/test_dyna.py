@@ -198,7 +198,7 @@ def test_quickstart_trains_evaluates_plots_and_saves(tmp_path, capsys):
     from stable_baselines3.common.env_util import make_vec_env as make
     from stable_baselines3.common.evaluation import evaluate_policy
 
-    from sb3_achgn.dyna.quickstart import main
+    from sb3_achgn.dyna.quickstart import main, training_episodes
 
     argv = ["--timesteps", "300", "--eval-freq", "150", "--learning-starts", "100", "--eval-episodes", "2"]
     argv += ["--max-episode-steps", "100", "--world-model", "achgn"]
@@ -206,6 +206,8 @@ def test_quickstart_trains_evaluates_plots_and_saves(tmp_path, capsys):
     evaluations = np.load(tmp_path / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [150, 300]
     assert imread(tmp_path / "learning_curve.png").std() > 0.01
+    lengths, returns = training_episodes(tmp_path)  # 300 steps of 100-step episodes, from SB3's monitor file
+    assert list(lengths) == [100, 100, 100] and np.all((returns >= 0) & (returns <= 100))  # rewards in [0, 1]
     loaded = ACHGNDyna.load(tmp_path / "model.zip")
     env = make("sb3_achgn/Acrobot-v0", seed=2, env_kwargs={"max_episode_steps": 100})
     returns, _ = evaluate_policy(loaded, env, n_eval_episodes=2, return_episode_rewards=True)

@@ -11,22 +11,23 @@ the agent (``model.zip``).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.figure import Figure
 from stable_baselines3.common.callbacks import EvalCallback, StopTrainingOnRewardThreshold
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import load_results
 
 from sb3_achgn.dyna.dyna import ACHGNDyna
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
+from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
+from sb3_achgn.utils.progress import show_progress
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 REFERENCES = (RESULTS / "rl-pendulum-v1-mbpo" / "summary.json", RESULTS / "rl-pendulum-v1-sac" / "summary.json")
@@ -52,22 +53,17 @@ def random_policy_returns(env_id: str, n_episodes: int, seed: int, env_kwargs: d
 
 
 def training_episodes(output: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Lengths and returns of the training episodes from SB3's ``*.monitor.csv`` (a JSON line, then a CSV)."""
-    lengths, returns = [], []
-    for path in sorted(output.glob("*.monitor.csv")):
-        with path.open() as file:
-            file.readline()  # the metadata line
-            for row in csv.DictReader(file):
-                lengths.append(int(row["l"]))
-                returns.append(float(row["r"]))
-    return np.array(lengths), np.array(returns)
+    """Lengths and returns of the training episodes, from SB3's ``*.monitor.csv`` (``monitor.load_results``)."""
+    if not list(output.glob("*.monitor.csv")):
+        return np.array([], dtype=int), np.array([])
+    episodes = load_results(str(output))  # sorted by wall-clock, as the episodes happened
+    return episodes["l"].to_numpy(dtype=int), episodes["r"].to_numpy(dtype=float)
 
 
 def plot_learning_curve(output: Path, env_id: str, random_mean: float) -> Path:
     evaluations = np.load(output / "evaluations.npz")
     steps, results = evaluations["timesteps"], evaluations["results"]
-    figure = Figure(figsize=(7, 4))  # no pyplot: no backend switched, nothing left open
-    axis = figure.subplots()
+    figure, axis = subplots(figsize=(7, 4))
     mean, std = results.mean(1), results.std(1)
     axis.plot(steps, mean, "o-", label="ACHGNDyna, evaluation (deterministic)")
     axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
@@ -116,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/achgn_dyna-<time>)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (default: one on a terminal)")
     args = parser.parse_args(argv)
     env_id = resolve_env_id(args.env)
     threshold = args.threshold if args.threshold is not None else RETURN_THRESHOLDS.get(env_id)
@@ -135,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "MlpPolicy", env, world_model=args.world_model, learning_starts=args.learning_starts,
         model_learning_starts=args.learning_starts, seed=args.seed, device=args.device,
     )  # fmt: skip
-    model.learn(args.timesteps, callback=callback, progress_bar=not args.no_progress)
+    model.learn(args.timesteps, callback=callback, progress_bar=show_progress() and not args.no_progress)
     model.save(output / "model")
     evaluations = np.load(output / "evaluations.npz")
     reached = [int(step) for step, value in zip(evaluations["timesteps"], evaluations["results"].mean(1), strict=True)
