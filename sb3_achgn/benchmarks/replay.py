@@ -44,6 +44,7 @@ from sb3_achgn.envs import make, resolve_env_id
 from sb3_achgn.envs.systems import find_system
 from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
+from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.world_models import (
     TrainerConfig,
     TrainingDivergedError,
@@ -193,7 +194,7 @@ def train_world_model(name: str, env_name: str, train: Windows, args: argparse.N
         batch_size=args.batch_size,
         seed=args.seed,
         patience=0,
-        progress_bar=not args.no_progress,
+        progress_bar=show_progress() and not args.no_progress,
     )
     trainer = WorldModelTrainer(model, config)
     start = time.perf_counter()
@@ -295,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--test-fraction", type=float, default=0.3, help="fraction of episodes held out for testing")
     parser.add_argument("--seed", type=int, default=0, help="seeds SAC, the split, model initialisation and batches")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (default: on a terminal)")
     parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/replay-<time>)")
     return parser
 
@@ -314,7 +315,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     th.set_num_threads(args.torch_threads)
     output: Path = args.output or default_output("replay")
     output.mkdir(parents=True, exist_ok=True)
-    progress = not args.no_progress
+    progress = show_progress() and not args.no_progress
 
     data: dict[str, tuple[TrajectoryDataset, dict[str, Any]]] = {}
     for env in envs:

@@ -47,6 +47,7 @@ from sb3_achgn.benchmarks.world_model_speed import (
 from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loop
 from sb3_achgn.envs.registration import parse_systems
 from sb3_achgn.utils.paths import default_output
+from sb3_achgn.utils.progress import show_progress
 
 SECTIONS = ("world_model", "ensemble", "dyna", "data")
 """The report's sections, in order; ``--only`` picks one."""
@@ -68,7 +69,7 @@ def bench_data(
 ) -> list[dict[str, Any]]:
     """Median steps/s of the batched generator and of the env.step loop, per system."""
     rows = []
-    for name in tqdm(systems, desc="data generation"):
+    for name in tqdm(systems, desc="data generation", disable=not show_progress()):
         batched, loop = [], []
         for repeat in range(repeats):
             batched.append(

@@ -21,6 +21,7 @@ from sb3_achgn.data.generate import generate_trajectories
 from sb3_achgn.envs import get_physics_spec, make, parse_systems
 from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
+from sb3_achgn.utils.progress import show_progress
 
 
 def draw(dataset: TrajectoryDataset, path: Path, trajectory: int = 0) -> Path:
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> Path:
     table = Table(title=f"{args.n_trajectories} trajectories x {args.length} steps per system, seed {args.seed}")
     for column in ("system", "obs", "act", "dt", "steps/s", "mean reward", "max |q|", "max |dq/dt|"):
         table.add_column(column, justify="left" if column == "system" else "right")
-    for name in tqdm(systems, desc="systems"):
+    for name in tqdm(systems, desc="systems", disable=not show_progress()):
         start = time.perf_counter()
         dataset = generate_trajectories(name, args.n_trajectories, args.length, args.seed, n_threads=args.threads)
         rate = dataset.n_trajectories * dataset.length / (time.perf_counter() - start)
