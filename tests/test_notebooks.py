@@ -81,7 +81,9 @@ def check_world_models(summary: dict[str, Any], cwd: Path) -> None:
     assert all(mae > 0 for mae in summary["test_mae"].values())
     horizon, obs_dim = 32, 3  # the smoke budget's open-loop horizon; the pendulum's (cos, sin, velocity)
     assert summary["prediction_shapes"] == {name: [horizon + 1, obs_dim] for name in models}
-    assert all(-1.0 <= rho <= 1.0 for rho in summary["energy_correlation"].values())
+    # Spearman's rho of each Hamiltonian model's H; NaN if a model's H came out constant over the trajectories.
+    assert set(summary["energy_correlation"]) == {"achgn", "achgn_paper"}
+    assert all(np.isfinite(rho) for rho in summary["energy_correlation"].values())
     # The default's action force vanishes at zero action; the paper's form is free to learn gravity there.
     assert summary["zero_action_force"]["achgn"] == 0.0 < summary["zero_action_force"]["achgn_paper"]
     for name in summary["files"]:
