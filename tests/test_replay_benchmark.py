@@ -96,9 +96,9 @@ def test_package_pendulum_episodes_are_env_trajectories():
     obs, actions, rewards = dataset.observations[0], dataset.actions[0], dataset.rewards[0]
     for t, action in enumerate(actions):
         env.unwrapped.set_state(*spec.obs_to_generalized(obs[t]))
-        next_obs = env.step(action)[0]
+        next_obs, reward = env.step(action)[:2]
         np.testing.assert_allclose(next_obs, obs[t + 1], atol=1e-9)
-        assert env.unwrapped.reward_fn(obs[t], action, obs[t + 1]) == pytest.approx(rewards[t], abs=1e-9)
+        assert reward == pytest.approx(rewards[t], abs=1e-9)
     assert info["episode_returns"] == pytest.approx([rewards.sum()])
 
 

@@ -2,12 +2,20 @@
 
 import csv
 import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
+from rliable.metrics import aggregate_iqm
 
-from sb3_achgn.benchmarks import rl
+from sb3_achgn.benchmarks import rl, rl_metrics, rl_report
+from sb3_achgn.benchmarks.common import machine_info
 from sb3_achgn.envs.systems import UnknownEnvironmentError
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 
 def test_global_regret_by_hand():
@@ -39,11 +47,9 @@ def test_steps_to_threshold_and_final_return():
     assert rl.final_return(returns, last=2) == pytest.approx(-165.0)
 
 
-def make_run(algo, seed, evals, episodes, ms=10.0):
+def make_run(algo, seed, evals, episodes, ms=10.0, system="pendulum"):
     evals, episodes = np.asarray(evals, float), np.asarray(episodes, float)
-    return rl.Run(
-        "pendulum", algo, seed, np.arange(1, len(evals) + 1) * 100, evals, np.arange(len(episodes)), episodes, ms
-    )
+    return rl.Run(system, algo, seed, np.arange(1, len(evals) + 1) * 100, evals, np.arange(len(episodes)), episodes, ms)
 
 
 def test_summary_uses_the_best_algorithm_as_reference():
@@ -62,7 +68,9 @@ def test_summary_uses_the_best_algorithm_as_reference():
     assert rows["achgn"]["steps_to_threshold"] == [100]
     assert rows["achgn"]["ms_per_step_vs_sac"] == pytest.approx(2.0)
     assert rows["sac"]["final_return"] == pytest.approx(700.0)
-    assert rows["sac"]["final_return_ci95"] > 0  # two seeds: a Student-t interval
+    # Final returns 600 and 800: standard error 141.42 / sqrt(2) = 100; Student-t with 1 degree of freedom: 12.706.
+    assert rows["sac"]["final_return_ci95"] == pytest.approx(12.7062 * 100.0, rel=1e-4)
+    assert rows["achgn"]["final_return_ci95"] == 0.0  # one seed: no interval
 
 
 def test_algorithm_specs_and_bad_names():
@@ -71,13 +79,52 @@ def test_algorithm_specs_and_bad_names():
         "achgn",
         {"rollout_horizon": 5, "real_ratio": 0.25},
     )
-    assert rl._split("sac,achgn[a=1,b=2],dnn") == ["sac", "achgn[a=1,b=2]", "dnn"]
+    # The bracket items are the KEY=VALUE items of the other flags: a list value keeps its commas.
+    assert rl.parse_algo("sac[policy_kwargs={'net_arch': [64, 64]},tau=0.01]") == (
+        "sac",
+        {"policy_kwargs": {"net_arch": [64, 64]}, "tau": 0.01},
+    )
+    assert rl.split_top_level("sac,achgn[a=1,b=2],dnn") == ["sac", "achgn[a=1,b=2]", "dnn"]
     with pytest.raises(ValueError, match="unknown algorithm 'ppo'"):
         rl.parse_algo("ppo")
-    with pytest.raises(ValueError, match="key=value"):
+    with pytest.raises(ValueError, match="'horizon': write KEY=VALUE"):
         rl.parse_algo("achgn[horizon]")
     with pytest.raises(UnknownEnvironmentError):
         rl.main(["--preset", "smoke", "--systems", "pendulumm", "--report-only"])
+
+
+def parse(*argv):
+    return rl.preset_from_args(rl.build_parser().parse_args(["--preset", "smoke", *argv]))
+
+
+def test_keyword_flags_take_key_value_items():
+    preset = parse(
+        "--sac-kwargs", "gradient_steps=10", 'policy_kwargs={"net_arch": [256, 256]}', "--dyna-kwargs",
+        "rollout_horizon=5", "real_ratio=0.25",
+    )  # fmt: skip
+    assert preset.sac_kwargs == {"gradient_steps": 10, "policy_kwargs": {"net_arch": [256, 256]}}
+    assert preset.dyna_kwargs == {"rollout_horizon": 5, "real_ratio": 0.25}  # replaces the preset's
+    with pytest.raises(ValueError, match="KEY=VALUE items, not JSON"):
+        parse("--sac-kwargs", '{"gradient_steps": 1}')
+    with pytest.raises(ValueError, match="cannot read the --dyna-kwargs item 'horizon'"):
+        parse("--dyna-kwargs", "horizon")
+    # --threshold: KEY=VALUE items too, numbers only; the others keep their defaults.
+    thresholds = rl.thresholds_from_args(["pendulum=300", "cartpole=-5"])
+    assert thresholds["pendulum"] == 300.0 and thresholds["cartpole"] == -5.0
+    assert thresholds["reacher"] == rl.THRESHOLDS["reacher"]
+    with pytest.raises(ValueError, match="SYSTEM=VALUE"):
+        rl.thresholds_from_args(["pendulum=high"])
+
+
+def test_run_folders_of_the_committed_results_are_found_again():
+    # Resuming and --report-only find a run by run_path(system, algo spec, seed): every committed run must be there.
+    metas = sorted(RESULTS.glob("rl-*/**/runs/*/*/seed*.json"))
+    assert len(metas) > 50
+    for path in metas:
+        meta = json.loads(path.read_text())
+        output = path.parents[3]
+        assert rl.run_path(output, meta["system"], meta["algo"], meta["seed"]).with_suffix(".json") == path
+    assert rl.slug("dnn_residual[real_ratio=0.5,rollout_freq=25]") == "dnn_residual-real_ratio=0.5-rollout_freq=25"
 
 
 def test_smoke_benchmark_end_to_end_and_resume(tmp_path, capsys):
@@ -86,23 +133,34 @@ def test_smoke_benchmark_end_to_end_and_resume(tmp_path, capsys):
     assert "2 to run" in capsys.readouterr().out
     csvs = sorted((tmp_path / "runs").glob("*/*/seed0.csv"))
     assert [path.parent.name for path in csvs] == ["achgn", "sac"]
-    assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
+    for figure in ("learning_curves.png", "performance_profile.png"):
+        assert (tmp_path / figure).stat().st_size > 10_000
     for path in csvs:
         with path.open() as file:
             rows = list(csv.DictReader(file))
         evals = [row for row in rows if row["kind"] == "eval"]
         assert [int(row["timestep"]) for row in evals] == [150, 300]
         assert sum(row["kind"] == "episode" for row in rows) == 3  # 100-step episodes
-        assert json.loads(path.with_suffix(".json").read_text())["ms_per_step"] > 0
-    # The summary agrees with the CSVs: recompute the regret from them.
+        meta = json.loads(path.with_suffix(".json").read_text())
+        assert meta["timesteps"] == 300 and meta["preset"]["eval_freq"] == 150
+        assert meta["preset"]["dyna_kwargs"] == rl.PRESETS["smoke"].dyna_kwargs
+    # The summary agrees with the CSVs: recompute the regret and the normalized score from them.
     runs = {run.algo: run for run in rl.read_runs(tmp_path)}
     best = max(rl.final_return(run.eval_returns) for run in runs.values())
     table = {row["algo"]: row for row in csv.DictReader((tmp_path / "summary.csv").open())}
+    aggregate = {row["algo"]: row for row in result["aggregate"]}
     for algo, run in runs.items():
         assert float(table[algo]["regret"]) == pytest.approx(rl.global_normalized_regret(run.episode_returns, best))
         assert float(table[algo]["best_return"]) == pytest.approx(best)
+        score = 1 - (best - rl.final_return(run.eval_returns)) / abs(best)
+        assert aggregate[algo]["iqm"] == pytest.approx(score)  # one run: the IQM is its score
+    profile = list(csv.DictReader((tmp_path / "performance_profile.csv").open()))
+    assert {row["algo"] for row in profile} == {"sac", "achgn"} and len(profile) == 2 * 101
     assert {row["algo"] for row in result["rows"]} == {"sac", "achgn"}
-    assert "python -m sb3_achgn.benchmarks.rl --preset smoke" in (tmp_path / "summary.md").read_text()
+    summary = (tmp_path / "summary.md").read_text()
+    assert "python -m sb3_achgn.benchmarks.rl --preset smoke" in summary
+    # Every table names its interval.
+    assert summary.count("Student-t interval over seeds") == 3 and summary.count("stratified-bootstrap") == 1
 
     # Started again: nothing to run, the finished runs untouched.
     stamps = [path.stat().st_mtime_ns for path in csvs]
@@ -121,8 +179,7 @@ def test_smoke_benchmark_end_to_end_and_resume(tmp_path, capsys):
 
 
 def test_same_seed_same_run(tmp_path):
-    preset = rl.PRESETS["smoke"]
-    preset = rl.replace(preset, timesteps=10_000, system_timesteps={"pendulum": 200}, eval_freq=100)
+    preset = replace(rl.PRESETS["smoke"], timesteps=10_000, system_timesteps={"pendulum": 200}, eval_freq=100)
     first = rl.run_one("pendulum", "sac", 3, preset, tmp_path / "a")
     second = rl.run_one("pendulum", "sac", 3, preset, tmp_path / "b")
     assert first["timesteps"] == second["timesteps"] == 200  # the system's own budget
@@ -131,6 +188,10 @@ def test_same_seed_same_run(tmp_path):
     np.testing.assert_array_equal(a.eval_returns, b.eval_returns)
     np.testing.assert_array_equal(a.episode_returns, b.episode_returns)
     assert a.eval_steps.tolist() == [100, 200]
+    # Read back exactly as written (the CSV's text, not a rounded float).
+    with rl.run_path(tmp_path / "a", "pendulum", "sac", 3).with_suffix(".csv").open() as file:
+        written = [float(row["return"]) for row in csv.DictReader(file) if row["kind"] == "episode"]
+    assert a.episode_returns.tolist() == written
 
 
 def test_per_system_budgets():
@@ -142,6 +203,7 @@ def test_per_system_budgets():
     assert preset("--timesteps", "500").steps_for("pendulum") == 500  # --timesteps: every system
     both = preset("--system-timesteps", "reacher=300", "--system-timesteps", "cartpole=400")
     assert [both.steps_for(s) for s in ("pendulum", "reacher", "cartpole")] == [20_000, 300, 400]
+    assert preset("--system-timesteps", "reacher=300", "cartpole=400") == both  # several items after one flag
     with pytest.raises(ValueError, match="SYSTEM=STEPS"):
         preset("--system-timesteps", "reacher=many")
     with pytest.raises(ValueError, match="'acrobot', which is not among the systems"):
@@ -160,12 +222,10 @@ def test_checkpoints_take_each_seeds_last_evaluation_before_them():
 
 
 def test_seeds_are_a_list_and_an_empty_benchmark_is_refused():
-    args = rl.build_parser().parse_args(["--preset", "smoke", "--seeds", "0"])
-    assert rl.preset_from_args(args).seeds == (0,)  # one seed, 0: not a count
-    args = rl.build_parser().parse_args(["--preset", "smoke", "--seeds", "3, 5"])
-    assert rl.preset_from_args(args).seeds == (3, 5)
+    assert parse("--seeds", "0").seeds == (0,)  # one seed, 0: not a count
+    assert parse("--seeds", "3, 5").seeds == (3, 5)
     with pytest.raises(ValueError, match="nothing to run"):
-        rl.preset_from_args(rl.build_parser().parse_args(["--preset", "smoke", "--algos", " "]))
+        parse("--algos", " ")
 
 
 def test_crossq_and_tqc_specs_labels_and_bases():
@@ -206,12 +266,79 @@ def test_iqm_and_the_model_effect_by_hand():
     reached = [make_run("crossq", 0, [0, 800], [0]), make_run("crossq:dnn", 0, [800, 800], [0])]
     (effect,) = rl.model_effect(rl.summarize(reached, {"pendulum": 700.0}, last=1))
     assert effect["steps_ratio"] == pytest.approx(0.5)  # 100 steps with the model against 200 without
-    assert "The world model's effect" in rl.markdown_summary(rows, "cmd", rl.machine_info())
+    assert "The world model's effect" in rl.markdown_summary(rows, "cmd", machine_info())
+
+
+def test_normalized_scores_by_hand():
+    assert rl.normalized_score(100.0, 200.0) == pytest.approx(0.5)  # R / R* where R* > 0
+    # Negative returns: 1 at R*, one less per |R*| lost, so that higher is still better.
+    assert rl.normalized_score(-200.0, -200.0) == pytest.approx(1.0)
+    assert rl.normalized_score(-300.0, -200.0) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="undefined"):
+        rl.normalized_score(1.0, 0.0)
+    runs = [
+        make_run("sac", 0, [100], [0]), make_run("sac", 1, [300], [0]),  # R* on pendulum: sac's mean, 200
+        make_run("achgn", 0, [50], [0]), make_run("achgn", 1, [150], [0]),
+        make_run("sac", 0, [-400], [0], system="reacher"), make_run("sac", 1, [-100], [0], system="reacher"),
+        make_run("achgn", 1, [-150], [0], system="reacher"),  # seed 0 missing on reacher: R* = -150
+        make_run("dnn", 0, [10], [0]),  # not run on reacher
+    ]  # fmt: skip
+    matrices, systems, notes = rl.score_matrices(runs, last=1)
+    assert systems == ["pendulum", "reacher"]
+    np.testing.assert_allclose(matrices["sac"], [[0.5, 1 - 250 / 150], [1.5, 1 + 50 / 150]])
+    np.testing.assert_allclose(matrices["achgn"], [[0.75, 1.0]])  # only seed 1 ran on both systems
+    assert "dnn" not in matrices and any(note.startswith("dnn left out") for note in notes)
+
+
+def test_stratified_bootstrap_by_hand():
+    # Two runs of one task, scores 0 and 1: a resample's mean is 0, 1/2 or 1 (probabilities 1/4, 1/2, 1/4), so the
+    # 95 % percentile interval of the mean is [0, 1].
+    (row,) = rl_metrics.aggregate_scores({"a": np.array([[0.0], [1.0]])}, reps=4000)
+    assert (row["mean"], row["mean_low"], row["mean_high"]) == (0.5, 0.0, 1.0)
+    # Stratified: each task resampled from its own runs. All of task 0 scores 0 and all of task 1 scores 1, so every
+    # resample has mean 1/2 exactly (pooling the runs would not).
+    (row,) = rl_metrics.aggregate_scores({"a": np.array([[0.0, 1.0], [0.0, 1.0], [0.0, 1.0]])}, reps=500)
+    assert (row["mean"], row["mean_low"], row["mean_high"]) == (0.5, 0.5, 0.5)
+    # The same seed, the same interval; another seed, another one; the caller's NumPy state is left alone.
+    noisy = {"a": np.random.default_rng(1).normal(size=(5, 3))}
+    np.random.seed(123)  # noqa: NPY002
+    expected_next = np.random.random()  # noqa: NPY002
+    np.random.seed(123)  # noqa: NPY002
+    first = rl_metrics.aggregate_scores(noisy, reps=500)
+    assert np.random.random() == expected_next  # noqa: NPY002
+    assert first == rl_metrics.aggregate_scores(noisy, reps=500)
+    assert first != rl_metrics.aggregate_scores(noisy, reps=500, seed=1)
+    assert first[0]["iqm"] == pytest.approx(aggregate_iqm(noisy["a"]))  # rliable's point estimate
+    assert first[0]["iqm_low"] < first[0]["iqm"] < first[0]["iqm_high"]
+
+
+def test_performance_profile_by_hand():
+    matrices = {"a": np.array([[0.2, 0.8], [0.4, 1.2]])}
+    taus = np.array([0.0, 0.3, 0.5, 1.0, 1.5])
+    profile = rl_metrics.performance_profiles(matrices, taus)["a"]
+    # Fraction of the four scores above each tau: all, 3 of 4 (0.4, 0.8, 1.2), 2, 1 (1.2), none.
+    np.testing.assert_allclose(profile["fraction"], [1.0, 0.75, 0.5, 0.25, 0.0])
+    assert np.all(profile["low"] <= profile["fraction"]) and np.all(profile["fraction"] <= profile["high"])
+    assert profile["low"][0] == profile["high"][0] == 1.0  # every resample is above 0
+
+
+def test_markdown_table_by_hand():
+    frame = pd.DataFrame({"system": ["pendulum"], "ms/step": ["1.5"]})
+    assert rl_report.markdown_table(frame) == "| system | ms/step |\n|---|---|\n| pendulum | 1.5 |\n"
+
+
+def test_report_of_committed_results_reproduces_their_summary(tmp_path):
+    # The report code reads results written before it: rebuilt, the committed summary.csv comes back byte for byte.
+    committed = RESULTS / "rl-pendulum-v1-contrib"
+    shutil.copytree(committed / "runs", tmp_path / "runs")
+    settings = json.loads((committed / "settings.json").read_text())
+    rl.report(tmp_path, dict(rl.THRESHOLDS), settings["command"])
+    assert (tmp_path / "summary.csv").read_bytes() == (committed / "summary.csv").read_bytes()
 
 
 @pytest.mark.parametrize(("algo", "dyna"), [("crossq:dnn_residual", True), ("tqc", False)])
 def test_crossq_and_tqc_runs_build_their_agent(algo, dyna, tmp_path):
-    preset = rl.replace(
+    preset = replace(
         rl.PRESETS["smoke"], system_timesteps={"pendulum": 200}, eval_freq=200,
         dyna_kwargs={**rl.PRESETS["smoke"].dyna_kwargs, "model_train_freq": 50},
     )  # fmt: skip

@@ -1,0 +1,140 @@
+"""What the RL benchmark runs: its presets, the algorithm specs (``crossq:achgn[real_ratio=0.2]``) and where each run
+is written (docs/benchmarks.md, "Reinforcement-learning benchmark")."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sb3_achgn.envs.systems import SYSTEMS
+from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
+from sb3_achgn.utils.cli import parse_assignments
+from sb3_achgn.world_models import WORLD_MODELS
+
+#: Return thresholds for "steps to threshold" (override with ``--threshold system=value``), by short name or id.
+THRESHOLDS: dict[str, float] = {key: value for key, value in RETURN_THRESHOLDS.items() if "/" not in key}
+DYNA_MODELS = ("achgn", "achgn_star", "dnn", "lnn", "hgn")
+BASE_AGENTS = {"sac": "SAC", "crossq": "CrossQ", "tqc": "TQC"}
+"""The model-free agents, by their names here and their labels."""
+DYNA_AGENTS = {"sac": "ACHGNDyna", "crossq": "ACHGNDynaCrossQ", "tqc": "ACHGNDynaTQC"}
+"""The Dyna class over each of them (sb3_achgn.dyna)."""
+
+
+@dataclass(frozen=True)
+class RLPreset:
+    """A budget of the RL benchmark; every field can be overridden on the command line."""
+
+    systems: tuple[str, ...]
+    """Systems (short names) or Gymnasium ids."""
+    algos: tuple[str, ...]
+    """``sac``/``crossq``/``tqc``, world-model names (ACHGNDyna) and ``crossq:<model>`` / ``tqc:<model>``, each
+    optionally with keywords in brackets."""
+    seeds: tuple[int, ...]
+    """One run per seed and (system, algorithm)."""
+    timesteps: int
+    """Environment steps per run (systems not in ``system_timesteps``)."""
+    eval_freq: int
+    """Environment steps between evaluations."""
+    eval_episodes: int
+    """Deterministic evaluation episodes per evaluation."""
+    learning_starts: int = 1000
+    """Random steps before SAC (and the world model) start training."""
+    max_episode_steps: int | None = None
+    """Shorter episodes than the env's own (None: the env's)."""
+    sac_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Agent keywords shared by every algorithm (each Dyna agent is its base agent plus its own)."""
+    dyna_kwargs: dict[str, Any] = field(default_factory=dict)
+    """ACHGNDyna keywords for every Dyna algorithm."""
+    system_timesteps: dict[str, int] = field(default_factory=dict)
+    """Per-system budgets that replace ``timesteps`` (every algorithm of a system gets the same)."""
+
+    def steps_for(self, system: str) -> int:
+        """The environment steps of each run on ``system``."""
+        return int(self.system_timesteps.get(system, self.timesteps))
+
+
+#: The preset fields that shape one run besides its budget (recorded in its JSON; a resume must match them).
+RUN_SETTINGS = ("eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs")
+
+
+PRESETS: dict[str, RLPreset] = {
+    # A few hundred steps on short episodes: the benchmark's own test.
+    "smoke": RLPreset(
+        systems=("pendulum",), algos=("sac", "achgn"), seeds=(0,), timesteps=400, eval_freq=200, eval_episodes=1,
+        learning_starts=100, max_episode_steps=100,
+        dyna_kwargs={
+            "model_train_freq": 100, "model_gradient_steps": 5, "branches_per_step": 4, "ensemble_size": 2,
+            "n_elites": 2,
+        },
+    ),
+    # This machine (2 cores): three of the seven systems, the algorithms the issue names, three seeds. The swing-up
+    # pendulum learns nothing in 10k steps, so it gets 20k; reacher and cartpole get 10k (27 runs: about 1 h 40 min).
+    "cpu": RLPreset(
+        systems=("pendulum", "reacher", "cartpole"), algos=("sac", "achgn", "dnn"), seeds=(0, 1, 2),
+        timesteps=10_000, eval_freq=2500, eval_episodes=3, system_timesteps={"pendulum": 20_000},
+    ),
+    # The paper's scale (a GPU and days): every system and every world model.
+    "paper": RLPreset(
+        systems=tuple(SYSTEMS), algos=("sac", *DYNA_MODELS), seeds=(0, 1, 2, 3, 4), timesteps=250_000,
+        eval_freq=5000, eval_episodes=10,
+    ),
+}  # fmt: skip
+
+
+def split_top_level(text: str) -> list[str]:
+    """Split on commas outside brackets, braces and parentheses: ``"sac,achgn[a=1,b=[2, 3]]"`` ->
+    ``["sac", "achgn[a=1,b=[2, 3]]"]``; parts are stripped and empty ones dropped."""
+    parts, depth, current = [], 0, ""
+    for char in text:
+        depth += (char in "[{(") - (char in "]})")
+        if char == "," and depth == 0:
+            parts.append(current)
+            current = ""
+        else:
+            current += char
+    return [part.strip() for part in [*parts, current] if part.strip()]
+
+
+def split_algo(name: str) -> tuple[str, str | None]:
+    """The base agent and the world model: ``"crossq:achgn"`` -> ``("crossq", "achgn")``, ``"achgn"`` ->
+    ``("sac", "achgn")``, ``"tqc"`` -> ``("tqc", None)``."""
+    base, sep, world = name.partition(":")
+    if not sep and base not in BASE_AGENTS:
+        base, world = "sac", name
+    if base not in BASE_AGENTS or (world and world not in WORLD_MODELS) or (sep and not world):
+        raise ValueError(
+            f"unknown algorithm {name!r}: use {', '.join(BASE_AGENTS)}, a world-model name ({', '.join(WORLD_MODELS)})"
+            " for ACHGNDyna, or crossq:<world model> / tqc:<world model>"
+        )
+    return base, world or None
+
+
+def parse_algo(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"achgn[rollout_horizon=5]"`` -> ``("achgn", {"rollout_horizon": 5})``: the KEY=VALUE items of the
+    project's other flags (:func:`sb3_achgn.utils.cli.parse_assignments`), comma-separated."""
+    match = re.fullmatch(r"\s*([A-Za-z0-9_]+(?::[A-Za-z0-9_]+)?)\s*(?:\[(.*)\])?\s*", spec)
+    if match is None:
+        raise ValueError(f"cannot read the algorithm {spec!r}: write a name, optionally with name[key=value,...]")
+    name, body = match.group(1), match.group(2)
+    split_algo(name)  # an unknown name fails here
+    return name, parse_assignments(split_top_level(body or ""), f"keyword of {spec!r}")
+
+
+def algo_label(spec: str) -> str:
+    """A reader's name: ``"crossq:achgn[real_ratio=0.2]"`` -> ``"ACHGNDynaCrossQ-achgn[real_ratio=0.2]"``."""
+    name, _ = parse_algo(spec)
+    base, world = split_algo(name)
+    label = BASE_AGENTS[base] if world is None else f"{DYNA_AGENTS[base]}-{world}"
+    return label + (spec[spec.index("[") :].strip() if "[" in spec else "")
+
+
+def slug(text: str) -> str:
+    """A folder name for a system or an algorithm spec (finished runs are found by it: keep it stable)."""
+    return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", text).strip("-")
+
+
+def run_path(output: Path, system: str, algo: str, seed: int) -> Path:
+    """``<output>/runs/<system>/<algo>/seed<k>``, to which ``.csv`` and ``.json`` are appended."""
+    return output / "runs" / slug(system) / slug(algo) / f"seed{seed}"

@@ -1,0 +1,218 @@
+"""The RL benchmark's report: ``summary.md`` / ``summary.json`` / ``summary.csv``, ``learning_curves.png`` and
+``performance_profile.png`` / ``.csv``, from the finished runs of an output folder (docs/benchmarks.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sb3_achgn.benchmarks.common import machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.rl_metrics import (
+    BOOTSTRAP_INTERVAL,
+    LAST_EVALUATIONS,
+    SEED_INTERVAL,
+    aggregate_scores,
+    checkpoint_returns,
+    mean_ci,
+    model_effect,
+    performance_profiles,
+    profile_taus,
+    score_matrices,
+    summarize,
+)
+from sb3_achgn.benchmarks.rl_presets import algo_label
+from sb3_achgn.benchmarks.rl_runs import Run, read_runs, write_csv
+
+SCORE_DEFINITION = (
+    f"Normalized score: 1 - (R* - R)/|R*| per run, R its final return (mean of its last {LAST_EVALUATIONS} "
+    "evaluations), R* the system's best final return among the compared algorithms (the regret's reference): "
+    "R/R* where R* > 0, and 1 at R* on every system."
+)
+
+
+def markdown_table(frame: pd.DataFrame) -> str:
+    """A GitHub Markdown table of ``frame``'s cells as they are (``DataFrame.to_markdown`` needs ``tabulate``)."""
+    lines = ["| " + " | ".join(str(column) for column in frame.columns) + " |", "|" + "---|" * len(frame.columns)]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in frame.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
+
+
+def _number(value: float | None, digits: int = 1) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+def _ratio(value: float | None) -> str:
+    return "—" if value is None else f"{value:.2f}x"
+
+
+def _steps(steps: list[int | None]) -> str:
+    return ", ".join("—" if s is None else str(s) for s in steps)
+
+
+def _ci(mean: float, half: float, digits: int) -> str:
+    return f"{mean:.{digits}f} ± {half:.{digits}f}"
+
+
+def markdown_model_effect(effects: list[dict[str, Any]]) -> str:
+    if not effects:
+        return ""
+    frame = pd.DataFrame([{
+        "system": e["system"], "base": algo_label(e["base"]), "with the world model": algo_label(e["dyna"]),
+        "steps to threshold (base → Dyna)": f"{_steps(e['base_steps'])} → {_steps(e['dyna_steps'])}",
+        "steps ratio": _ratio(e["steps_ratio"]),
+        "regret (base → Dyna)": f"{_ci(*e['base_regret'], 2)} → {_ci(*e['dyna_regret'], 2)}",
+        "final IQM (base → Dyna)": f"{e['base_iqm']:.1f} → {e['dyna_iqm']:.1f}",
+        "wall-clock ratio": _ratio(e["ms_ratio"]),
+    } for e in effects])  # fmt: skip
+    return (
+        "## The world model's effect (each Dyna agent beside its base agent, same agent keywords)\n\n"
+        "Steps ratio: median steps to threshold with the model over without (below 1: the model helps; — where a "
+        "seed did not reach it). Wall-clock ratio: ms per step with over without.\n\n"
+        f"{markdown_table(frame)}\nRegret: mean ± {SEED_INTERVAL}.\n\n"
+    )
+
+
+def markdown_aggregate(aggregate: list[dict[str, Any]], systems: list[str], notes: list[str]) -> str:
+    if not aggregate:
+        return ""
+    frame = pd.DataFrame([{
+        "algorithm": algo_label(row["algo"]), "systems": row["systems"], "runs": row["runs"],
+        "IQM normalized score [95% CI]": f"{row['iqm']:.3f} [{row['iqm_low']:.3f}, {row['iqm_high']:.3f}]",
+        "mean normalized score [95% CI]": f"{row['mean']:.3f} [{row['mean_low']:.3f}, {row['mean_high']:.3f}]",
+    } for row in aggregate])  # fmt: skip
+    return (
+        f"## Over systems ({', '.join(systems)}): interquartile mean of normalized scores\n\n"
+        f"{SCORE_DEFINITION} IQM: the 25 %-trimmed mean of every run's score, pooled over systems (Agarwal et al. "
+        "2021). `performance_profile.png` draws the fraction of runs above each score.\n\n"
+        f"{markdown_table(frame)}\nCI: {BOOTSTRAP_INTERVAL}." + "".join(f" {note}." for note in notes) + "\n\n"
+    )
+
+
+def markdown_summary(
+    rows: list[dict[str, Any]], command: str, machine: dict[str, Any], aggregate_section: str = ""
+) -> str:
+    kind = rows[0]["regret_kind"] if rows else "global"
+    frame = pd.DataFrame([{
+        "system": row["system"], "algorithm": algo_label(row["algo"]), "seeds": row["seeds"],
+        "final return": _ci(row["final_return"], row["final_return_ci95"], 1),
+        "final IQM": f"{row['final_return_iqm']:.1f}", "regret": _ci(row["regret"], row["regret_ci95"], 2),
+        "threshold": _number(row["threshold"], 0), "steps to threshold": _steps(row["steps_to_threshold"]),
+        "ms/step": f"{row['ms_per_step']:.1f}", "vs SAC": _ratio(row["ms_per_step_vs_sac"]),
+    } for row in rows])  # fmt: skip
+    return (
+        f"# RL benchmark: model-free agents against their Dyna\n\nCommand: `{command}`\n\n{machine_line(machine)}\n\n"
+        + markdown_model_effect(model_effect(rows))
+        + aggregate_section
+        + "## Every algorithm\n\n"
+        f"Regret: {kind} normalized regret (episodes of return lost; lower is better). Steps to threshold: the "
+        "first evaluation at or above it, per seed (— not reached in the budget). Final IQM: the interquartile mean "
+        f"of the last {LAST_EVALUATIONS} evaluations of every seed, pooled. ms/step: training wall-clock per "
+        "environment step (evaluations excluded), and its ratio to SAC's.\n\n"
+        f"{markdown_table(frame)}\nFinal return and regret: mean ± {SEED_INTERVAL}.\n"
+    )
+
+
+def markdown_checkpoints(rows: list[dict[str, Any]]) -> str:
+    parts = ["", "Evaluation return at fixed checkpoints:", ""]
+    for system in dict.fromkeys(row["system"] for row in rows):
+        group = [row for row in rows if row["system"] == system]
+        steps = sorted({step for row in group for step in row["returns"]})
+        frame = pd.DataFrame(
+            [[algo_label(row["algo"])] + ["—" if s not in row["returns"] else _ci(*row["returns"][s], 1) for s in steps]
+             for row in group],
+            columns=[system, *(f"{step} steps" for step in steps)],
+        )  # fmt: skip
+        parts += [markdown_table(frame)]
+    parts += [f"Mean ± {SEED_INTERVAL}.", ""]
+    return "\n".join(parts)
+
+
+def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
+    """One line per (system, algorithm); the seeds' steps to threshold space-separated (``None``: not reached)."""
+    frame = pd.DataFrame(rows)
+    frame["steps_to_threshold"] = [" ".join(str(s) for s in steps) for steps in frame["steps_to_threshold"]]
+    write_csv(frame, path)
+
+
+def plot_learning_curves(runs: list[Run], thresholds: dict[str, float], path: Path) -> Path:
+    """Evaluation return against environment steps, mean and 95% Student-t band over seeds, one panel per system."""
+    from sb3_achgn.utils.figures import subplots
+
+    systems = sorted({run.system for run in runs})
+    figure, axes = subplots(1, len(systems), figsize=(5 * len(systems), 3.8), squeeze=False)
+    for axis, system in zip(axes[0], systems, strict=True):
+        algos = sorted({run.algo for run in runs if run.system == system})
+        for algo in algos:
+            group = [run for run in runs if run.system == system and run.algo == algo]
+            length = min(len(run.eval_steps) for run in group)
+            steps = group[0].eval_steps[:length]
+            returns = np.stack([run.eval_returns[:length] for run in group])  # (seeds, evaluations)
+            stats = np.array([mean_ci(column) for column in returns.T]).reshape(-1, 2)
+            axis.plot(steps, stats[:, 0], "o-", ms=3, label=f"{algo_label(algo)} ({len(group)} seeds)")
+            axis.fill_between(steps, stats[:, 0] - stats[:, 1], stats[:, 0] + stats[:, 1], alpha=0.2)
+        if system in thresholds:
+            axis.axhline(thresholds[system], color="gray", ls="--", lw=1, label="threshold")
+        axis.set_title(system)
+        axis.set_xlabel("environment steps")
+        axis.set_ylabel("evaluation return (mean, 95% Student-t band)")
+        axis.legend(fontsize=7, loc="best")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100)
+    return path
+
+
+def profile_frame(taus: np.ndarray, profiles: dict[str, dict[str, np.ndarray]]) -> pd.DataFrame:
+    """The performance profiles in long form: ``algo, tau, fraction, low, high``."""
+    return pd.concat(
+        [pd.DataFrame({"algo": algo, "tau": taus, **profile}) for algo, profile in profiles.items()], ignore_index=True
+    )
+
+
+def plot_performance_profile(frame: pd.DataFrame, systems: list[str], path: Path) -> Path:
+    """rliable's performance profile: the fraction of runs scoring above tau, with its bootstrap band."""
+    from sb3_achgn.utils.figures import subplots
+
+    figure, axis = subplots(figsize=(6, 4))
+    for algo, group in frame.groupby("algo", sort=True):
+        (line,) = axis.plot(group["tau"], group["fraction"], label=algo_label(str(algo)))
+        axis.fill_between(group["tau"], group["low"], group["high"], color=line.get_color(), alpha=0.12, lw=0)
+    axis.axvline(1.0, color="gray", ls="--", lw=1)
+    axis.set_xlabel("normalized score τ (1: the system's best final return)")
+    axis.set_ylabel("fraction of runs with score > τ")
+    axis.set_title(f"Performance profile over {', '.join(systems)} (95% stratified bootstrap)", fontsize=9)
+    axis.legend(fontsize=7, loc="best")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100)
+    return path
+
+
+def report(output: Path, thresholds: dict[str, float], command: str, regret: str = "global") -> dict[str, Any]:
+    """Read every finished run under ``output`` and write the summary table, CSV and the figures."""
+    runs = read_runs(output)
+    if not runs:
+        raise FileNotFoundError(f"no finished runs under {output / 'runs'}: run the benchmark first")
+    rows = summarize(runs, thresholds, regret=regret)
+    machine = machine_info()
+    checkpoints = checkpoint_returns(runs)
+    matrices, systems, notes = score_matrices(runs)
+    aggregate = aggregate_scores(matrices)
+    markdown = markdown_summary(rows, command, machine, markdown_aggregate(aggregate, systems, notes))
+    markdown += markdown_checkpoints(checkpoints)
+    payload = {
+        "command": command, "machine": machine, "model_effect": model_effect(rows), "rows": rows,
+        "aggregate": {"systems": systems, "interval": BOOTSTRAP_INTERVAL, "notes": notes, "rows": aggregate},
+        "checkpoints": checkpoints,
+    }  # fmt: skip
+    write_report(output, "summary", payload, markdown)
+    write_summary_csv(rows, output / "summary.csv")
+    plot_learning_curves(runs, thresholds, output / "learning_curves.png")
+    if matrices:
+        profile = profile_frame(profile_taus(matrices), performance_profiles(matrices, profile_taus(matrices)))
+        write_csv(profile, output / "performance_profile.csv")
+        plot_performance_profile(profile, systems, output / "performance_profile.png")
+    return {"rows": rows, "aggregate": aggregate, "markdown": markdown}

@@ -1,0 +1,174 @@
+"""One run of the RL benchmark: train, record, write its CSV and JSON; check a finished run before resuming; read
+runs back (docs/benchmarks.md, "Reinforcement-learning benchmark")."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sb3_achgn.benchmarks.rl_presets import DYNA_AGENTS, RUN_SETTINGS, RLPreset, parse_algo, run_path, split_algo
+from sb3_achgn.envs.registration import resolve_env_id
+
+RUN_COLUMNS = ("kind", "timestep", "return", "return_std", "wall_s")
+"""A run's CSV: one row per evaluation (``kind`` ``eval``) and per training episode (``episode``)."""
+CSV_LINE_END = "\r\n"
+"""The line ending of every CSV of the benchmark: ``csv.writer``'s, which wrote the committed results."""
+
+
+def write_csv(frame: pd.DataFrame, path: Path) -> None:
+    """``frame`` as the benchmark's CSVs are written: floats as Python's shortest round-trip repr (pandas 2 writes
+    17 significant digits), ``csv.writer``'s line ending, so rebuilt files equal the committed ones byte for byte."""
+    frame.to_csv(path, index=False, lineterminator=CSV_LINE_END, float_format=lambda value: repr(float(value)))
+
+
+def run_one(
+    system: str, algo: str, seed: int, preset: RLPreset, output: Path, torch_threads: int = 1, progress: bool = False
+) -> dict[str, Any]:
+    """Train one (system, algorithm, seed), writing its CSV and then its JSON; returns the JSON's content."""
+    import torch as th
+    from sb3_contrib import TQC, CrossQ
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_achgn import dyna as dyna_agents
+
+    th.set_num_threads(torch_threads)
+    env_id = resolve_env_id(system)
+    name, extra = parse_algo(algo)
+    env_kwargs = {} if preset.max_episode_steps is None else {"max_episode_steps": preset.max_episode_steps}
+    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
+    eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs)
+    # SAC's updates per step are the same for every algorithm (SB3's 1 unless the preset or a bracket says), so
+    # that ACHGNDyna's own default of 10 does not stand in for the model's contribution.
+    kwargs: dict[str, Any] = {
+        "learning_starts": preset.learning_starts, "gradient_steps": 1, **preset.sac_kwargs, "seed": seed
+    }  # fmt: skip
+    base, world = split_algo(name)
+    if world is None:
+        agent = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[base]
+        model = agent("MlpPolicy", env, device="cpu", **{**kwargs, **extra})
+    else:
+        dyna = {"model_learning_starts": preset.learning_starts, **preset.dyna_kwargs}
+        agent = getattr(dyna_agents, DYNA_AGENTS[base])
+        model = agent("MlpPolicy", env, device="cpu", world_model=world, **{**kwargs, **dyna, **extra})
+
+    timesteps = preset.steps_for(system)
+    rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)
+
+    class Recorder(BaseCallback):
+        """Training episodes from the Monitor's ``info["episode"]``; evaluations every ``eval_freq`` steps."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.start = time.perf_counter()
+            self.eval_seconds = 0.0
+
+        def wall(self) -> float:
+            return time.perf_counter() - self.start - self.eval_seconds
+
+        def evaluate(self) -> None:
+            began = time.perf_counter()
+            returns, _ = evaluate_policy(
+                self.model, eval_env, n_eval_episodes=preset.eval_episodes, deterministic=True,
+                return_episode_rewards=True,
+            )  # fmt: skip
+            self.eval_seconds += time.perf_counter() - began
+            rows.append(("eval", self.num_timesteps, float(np.mean(returns)), float(np.std(returns)), self.wall()))
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:
+                    rows.append(("episode", self.num_timesteps, float(info["episode"]["r"]), 0.0, self.wall()))
+            if self.num_timesteps % preset.eval_freq == 0 or self.num_timesteps == timesteps:
+                self.evaluate()
+            return True
+
+    recorder = Recorder()
+    model.learn(timesteps, callback=recorder, progress_bar=progress)
+    train_seconds = recorder.wall()
+    model_error = None if world is None else replay_model_error(model, seed)
+    path = run_path(output, system, algo, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(pd.DataFrame(rows, columns=list(RUN_COLUMNS)), path.with_suffix(".csv"))
+    summary = {
+        "system": system, "env_id": env_id, "algo": algo, "seed": seed, "timesteps": timesteps,
+        "train_seconds": train_seconds, "eval_seconds": recorder.eval_seconds,
+        "ms_per_step": 1000.0 * train_seconds / timesteps, "torch_threads": torch_threads,
+        "preset": {k: getattr(preset, k) for k in RUN_SETTINGS},
+        "world_model_failures": getattr(model, "world_model_failures", None),
+        "world_model_replay_mae": model_error,
+    }  # fmt: skip
+    temporary = path.with_suffix(".json.tmp")
+    temporary.write_text(json.dumps(summary, indent=2) + "\n")
+    temporary.replace(path.with_suffix(".json"))  # the JSON, written last, marks the run finished
+    return summary
+
+
+def run_one_star(args: tuple[Any, ...]) -> dict[str, Any]:
+    """:func:`run_one` on one tuple of arguments (what a process pool submits)."""
+    return run_one(*args)
+
+
+def replay_model_error(model: Any, seed: int, n_windows: int = 256, steps: int = 32) -> dict[str, float] | None:
+    """The final world model's open-loop MAE on windows of the agent's own replay buffer (1 step and 1..32)."""
+    from sb3_achgn.dyna.windows import sample_buffer_windows
+    from sb3_achgn.world_models import evaluate
+
+    try:
+        windows = sample_buffer_windows(model.replay_buffer, n_windows, steps, np.random.default_rng(seed))
+    except ValueError:  # episodes shorter than the window
+        return None
+    result = evaluate(model.world_model, windows)
+    return {"one_step": float(result.per_step[0]), "mean_1_to_32": float(result.mae)}
+
+
+def check_finished_run(path: Path, preset: RLPreset, system: str) -> None:
+    """Raise if the finished run at ``path`` was made with other settings than ``preset`` asks for ``system``."""
+    meta = json.loads(path.with_suffix(".json").read_text())
+    recorded = {"timesteps": meta["timesteps"], **{k: meta["preset"].get(k) for k in RUN_SETTINGS}}
+    wanted = {"timesteps": preset.steps_for(system), **{k: getattr(preset, k) for k in RUN_SETTINGS}}
+    differ = [f"{key} {recorded[key]!r} (asked: {wanted[key]!r})" for key in wanted if recorded[key] != wanted[key]]
+    if differ:
+        raise ValueError(
+            f"the finished run {path.with_suffix('.json')} was made with other settings: {'; '.join(differ)}. "
+            "Give another --output, or the same settings to resume"
+        )
+
+
+@dataclass
+class Run:
+    """One finished run, read back from its CSV and JSON."""
+
+    system: str
+    algo: str
+    seed: int
+    eval_steps: np.ndarray
+    eval_returns: np.ndarray
+    episode_steps: np.ndarray
+    episode_returns: np.ndarray
+    ms_per_step: float
+
+
+def read_run(path: Path) -> Run:
+    """The run at ``path`` (without suffix); returns read back exactly as written."""
+    meta = json.loads(path.with_suffix(".json").read_text())
+    table = pd.read_csv(path.with_suffix(".csv"), float_precision="round_trip")  # exact, as csv wrote them
+    evals, episodes = table[table["kind"] == "eval"], table[table["kind"] == "episode"]
+    return Run(
+        meta["system"], meta["algo"], int(meta["seed"]), evals["timestep"].to_numpy(int),
+        evals["return"].to_numpy(float), episodes["timestep"].to_numpy(int), episodes["return"].to_numpy(float),
+        float(meta["ms_per_step"]),
+    )  # fmt: skip
+
+
+def read_runs(output: Path) -> list[Run]:
+    """Every finished run (one with its JSON) under ``output/runs``."""
+    return [read_run(path.with_suffix("")) for path in sorted((output / "runs").glob("*/*/seed*.json"))]
