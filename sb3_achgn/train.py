@@ -8,7 +8,8 @@ Before handing over to rl_zoo3's own ``train()``, this module adds ``achgn_dyna`
 ``achgn_dyna_tqc`` to rl_zoo3's algorithm table (with hyperparameter samplers for ``-optimize`` where rl_zoo3 has
 one for the base agent: SAC and TQC, not CrossQ), translates a short ``--env`` name (``pendulum``) to its
 Gymnasium id (``sb3_achgn/Pendulum-v0``, the key rl_zoo3 looks hyperparameters up by), and, unless ``-conf`` is
-given, reads the hyperparameters from ``zoo_configs/<algo>.yml`` where that file exists. Every other flag is
+given, reads the hyperparameters from ``zoo_configs/<algo>.yml`` where that file exists (the checkout's top-level
+folder, else the copy an installed wheel carries: :func:`zoo_configs_dir`). Every other flag is
 rl_zoo3's, unchanged, and models land where rl_zoo3 puts them: ``logs/<algo>/<env>_<run>/<env>.zip``, with
 ``/`` in the env id written as ``-``. ``python -m sb3_achgn.enjoy`` does the same for rl_zoo3's enjoy script.
 """
@@ -36,9 +37,14 @@ ALGO = "achgn_dyna"
 DYNA_ALGOS: dict[str, type] = {ALGO: ACHGNDyna, "achgn_dyna_crossq": ACHGNDynaCrossQ, "achgn_dyna_tqc": ACHGNDynaTQC}
 """Every Dyna agent by its rl_zoo3 name; the base agent's name is what follows ``achgn_dyna_`` (``sac`` alone)."""
 
-ZOO_CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
-"""The project's rl_zoo3 hyperparameter files, one per algorithm (``achgn_dyna.yml``, ``sac.yml``), beside the
-package in the source tree (an editable install)."""
+CHECKOUT_ZOO_CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
+"""The project's rl_zoo3 hyperparameter files in a source checkout (an editable install): the top-level folder."""
+PACKAGED_ZOO_CONFIGS = Path(__file__).resolve().parent / "zoo_configs"
+"""The same files as a wheel carries them, inside the package (setup.cfg maps ``zoo_configs/`` there)."""
+
+
+class ZooConfigsNotFoundError(FileNotFoundError):
+    """Neither a checkout's ``zoo_configs/`` nor the package's copy exists: the installation is incomplete."""
 
 
 def sample_achgn_dyna_params(
@@ -77,9 +83,29 @@ def register() -> None:
         hyperparams_opt.HYPERPARAMS_CONVERTER[name] = hyperparams_opt.convert_offpolicy_params
 
 
+def zoo_configs_dir() -> Path:
+    """The folder of the project's rl_zoo3 hyperparameter files, one per algorithm (``achgn_dyna.yml``, ``sac.yml``).
+
+    A checkout's top-level ``zoo_configs/`` wins, so that an edit there takes effect without reinstalling; an
+    installed wheel reads its packaged copy. With neither, training with rl_zoo3's defaults instead of the
+    project's would be a silent change of every run: this raises :class:`ZooConfigsNotFoundError`.
+    """
+    # The checkout's folder counts only beside the checkout's setup.cfg: a wheel's parent is site-packages, where
+    # another distribution's top-level zoo_configs/ could lie.
+    if (CHECKOUT_ZOO_CONFIGS.parent / "setup.cfg").is_file() and CHECKOUT_ZOO_CONFIGS.is_dir():
+        return CHECKOUT_ZOO_CONFIGS
+    if PACKAGED_ZOO_CONFIGS.is_dir():
+        return PACKAGED_ZOO_CONFIGS
+    raise ZooConfigsNotFoundError(
+        f"sb3_achgn's rl_zoo3 configs are missing: neither {CHECKOUT_ZOO_CONFIGS} (a source checkout) nor "
+        f"{PACKAGED_ZOO_CONFIGS} (an installed wheel) exists. Reinstall sb3-achgn (pip install .), or pass your own "
+        "file with --conf-file."
+    )
+
+
 def config_file(algo: str) -> Path | None:
-    """``zoo_configs/<algo>.yml`` if the project has one, else None (rl_zoo3 then uses its own)."""
-    path = ZOO_CONFIGS / f"{algo}.yml"
+    """``<zoo_configs_dir()>/<algo>.yml`` if the project has a file for ``algo``, else None (rl_zoo3 uses its own)."""
+    path = zoo_configs_dir() / f"{algo}.yml"
     return path if path.is_file() else None
 
 
@@ -120,8 +146,10 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
     parser.add_argument("--env", default="CartPole-v1")
     parser.add_argument("-conf", "--conf-file", default=None)
     known, _ = parser.parse_known_args(args)
+    if known.conf_file is not None:
+        return args
     config = config_file(known.algo)
-    if known.conf_file is None and config is not None:
+    if config is not None:
         zoo_own = Path(hyperparams_opt.__file__).parent / "hyperparams" / f"{known.algo}.yml"
         if not zoo_own.is_file() or known.env in yaml.safe_load(config.read_text()):
             args = ["--conf-file", str(config), *args]  # first, so that it ends no list of values (--hyperparams)

@@ -89,7 +89,7 @@ def test_the_vectorised_members_equal_each_member_alone(name, windows):
             stacked = model.members.get_parameter(key).grad[index]
             th.testing.assert_close(stacked, parameter.grad, rtol=1e-4, atol=1e-6)
         th.testing.assert_close(model.member(index).rollout(obs[:, :1], act), predictions[index], rtol=0, atol=1e-6)
-    assert float(loss) == pytest.approx(total, rel=1e-5)  # the ensemble's loss is the sum of the members'
+    assert float(loss.detach()) == pytest.approx(total, rel=1e-5)  # the ensemble's loss is the sum of the members'
     th.testing.assert_close(model.rollout(obs[:, :1], act), predictions[model.elite_indices].mean(0), rtol=0, atol=0)
 
 

@@ -1,6 +1,8 @@
 """The Gymnasium side of the seven systems: registration, names, spaces, seeding, truncation, errors, rendering."""
 
+import ast
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -10,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sb3_achgn
-from sb3_achgn.envs import SYSTEMS, UnknownEnvironmentError, get_physics_spec, make, resolve_env_id
+from sb3_achgn.envs import ASSETS, SYSTEMS, UnknownEnvironmentError, get_physics_spec, make, resolve_env_id
 
 # docs/environments.md, "Per system": (obs dim, action dim, action scale, actuated coordinates, dt)
 TABLE = {
@@ -172,3 +174,29 @@ def test_rgb_array_frame(system):
 def test_package_exports():
     assert sb3_achgn.__version__.count(".") == 2
     assert sb3_achgn.make is make and sb3_achgn.SYSTEMS is SYSTEMS
+
+
+def envs_imports(module: Path) -> set[str]:
+    """The ``sb3_achgn.envs`` modules that ``module`` imports anywhere in its body, functions included."""
+    names = set()
+    for node in ast.walk(ast.parse(module.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+    return {name.removeprefix("sb3_achgn.envs.") for name in names if name.startswith("sb3_achgn.envs.")}
+
+
+def test_envs_modules_import_one_way():
+    """Imports among the env modules form no cycle: physics specs use the rewards, never the reverse."""
+    graph = {path.stem: envs_imports(path) for path in Path(sb3_achgn.envs.__file__).parent.glob("*.py")}
+    assert graph["rewards"] == set() and "rewards" in graph["systems"]
+    order: list[str] = []  # a topological order exists exactly when there is no cycle
+    while len(order) < len(graph):
+        ready = sorted(name for name, needs in graph.items() if name not in order and needs <= set(order))
+        assert ready, f"import cycle among {sorted(set(graph) - set(order))}"
+        order += ready
+
+
+def test_assets_are_the_seven_models_and_the_shared_defaults():
+    assert {path.name for path in ASSETS.iterdir()} == {spec.xml for spec in SYSTEMS.values()} | {"common.xml"}

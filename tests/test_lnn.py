@@ -21,7 +21,10 @@ from sb3_achgn.world_models.registry import WorldModelUnavailableError, make_wor
 c = th.cos
 
 # torch loads its forward-mode decompositions through torch.jit.script on the first jvp (the closed forms' path).
-pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning"),
+    pytest.mark.usefixtures("one_thread"),
+]
 
 
 def symmetric(q: th.Tensor, upper: list[list[th.Tensor | float]]) -> th.Tensor:
@@ -111,9 +114,6 @@ RK2_ERROR_BOUND = {
     "cart3pole": 0.25,  # 8.2e-2
     "acro3bot": 0.7,  # 2.3e-1
 }
-
-
-pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def lnn(name: str, **kwargs) -> LagrangianNetwork:

@@ -7,6 +7,7 @@ import pytest
 import torch as th
 
 from sb3_achgn.data import Windows
+from sb3_achgn.utils.progress import PROGRESS_VARIABLE
 from sb3_achgn.world_models import (
     TrainingDivergedError,
     WorldModelEnsemble,
@@ -147,3 +148,19 @@ def test_refit_of_an_ensemble_bootstraps_and_chooses_elites_on_the_held_out_wind
     errors = model.member_errors(val)
     assert sorted(model.elite_indices.tolist()) == sorted(np.argsort(errors)[:2].tolist())
     assert evaluate(model, val).mae == pytest.approx(result.best_val_mae, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("setting", "variable", "shown"),
+    [(None, None, False), (None, "1", True), (None, "0", False), (True, "0", True), (False, "1", False)],
+)
+def test_the_progress_bar_shows_on_a_terminal_unless_told(windows, monkeypatch, capsys, setting, variable, shown):
+    """None follows show_progress(): under pytest stderr is no terminal, so only SB3_ACHGN_PROGRESS=1 shows it."""
+    if variable is None:
+        monkeypatch.delenv(PROGRESS_VARIABLE, raising=False)
+    else:
+        monkeypatch.setenv(PROGRESS_VARIABLE, variable)
+    trainer = WorldModelTrainer(build(), gradient_steps=3, batch_size=4, progress_bar=setting)
+    assert trainer.shows_progress is shown
+    trainer.fit(windows)
+    assert ("dnn_residual: 100%" in capsys.readouterr().err) is shown  # tqdm's bar, named after the model

@@ -1,5 +1,7 @@
 """The world-model contract, GECO, the trainer, the evaluator and checkpoints, on tiny budgets."""
 
+import inspect
+import json
 from itertools import pairwise
 
 import gymnasium as gym
@@ -22,6 +24,8 @@ from sb3_achgn.world_models import (
     save_world_model,
 )
 
+# The LNN's known-physics callables (a test's exact M(q) or V(q)) cannot be saved and are not part of its config.
+UNSAVED = {"mass_matrix", "potential"}
 SMALL = {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 4}
 
 
@@ -146,6 +150,20 @@ def test_save_load_round_trip_and_mismatch_errors(tmp_path, windows):
     (tmp_path / "junk.pt").write_text("not a checkpoint")
     with pytest.raises(CheckpointMismatchError, match="not a sb3_achgn world-model checkpoint"):
         load_world_model(tmp_path / "junk.pt")
+
+
+@pytest.mark.parametrize("name", list(WORLD_MODELS))
+def test_config_records_every_keyword_and_every_model_round_trips(name, tmp_path, windows):
+    model = build(name)
+    positional = {"self", "obs_dim", "act_dim", "dt", "physics_spec"}
+    assert set(model.config["kwargs"]) == set(inspect.signature(type(model).__init__).parameters) - positional - UNSAVED
+    assert json.loads(json.dumps(model.config)) == model.config  # lists and dicts only: JSON gives it back equal
+    obs = th.as_tensor(windows.observations[:4], dtype=th.float32)
+    act = th.as_tensor(windows.actions[:4], dtype=th.float32)
+    model.set_normalization(obs.reshape(-1, obs.shape[-1]), act.reshape(-1, act.shape[-1]))
+    loaded = load_world_model(save_world_model(model, tmp_path / f"{name}.pt"))
+    assert type(loaded) is type(model) and loaded.config == model.config
+    th.testing.assert_close(loaded.eval().rollout(obs[:, 0], act), model.eval().rollout(obs[:, 0], act), rtol=0, atol=0)
 
 
 def test_bad_input_errors(windows):

@@ -24,6 +24,7 @@ from sb3_achgn import enjoy, train
 from sb3_achgn.dyna import ACHGNDyna, ACHGNDynaTQC, DynaMixin
 from sb3_achgn.envs import SYSTEMS
 
+ROOT = Path(__file__).resolve().parents[1]
 SEVEN = [spec.env_id for spec in SYSTEMS.values()]
 ENVS = [*SEVEN, "Pendulum-v1", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]
 # Each Dyna agent's rl_zoo3 name and the model-free agent it is built on.
@@ -74,7 +75,7 @@ def zoo_flags(log_folder: Path, n: int = 48, seed: int = 3) -> list[str]:
 # -- the YAML files ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("algo", ALGO_NAMES)
 def test_configs_cover_exactly_the_required_envs(algo):
-    assert train.config_file(algo) == train.ZOO_CONFIGS / f"{algo}.yml"
+    assert train.config_file(algo) == train.zoo_configs_dir() / f"{algo}.yml" == ROOT / "zoo_configs" / f"{algo}.yml"
     assert set(load_config(algo)) == {"default", *ENVS}
     assert set(SEVEN) <= set(gym.registry)
 

@@ -13,6 +13,7 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco import MujocoEnv
 from gymnasium.utils import EzPickle
 
+from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
 
 ASSETS = Path(__file__).parent / "assets"
@@ -126,10 +127,6 @@ class ControlSystemEnv(MujocoEnv, EzPickle):
         self._obs = self._get_obs()
         return self._obs.copy()
 
-    def reward_fn(self, obs: Any, action: Any, next_obs: Any) -> Any:
-        """The batched reward of (obs, action, next_obs), numpy or torch, equal to what ``step`` returns."""
-        return self.physics_spec.reward(obs, action, next_obs)
-
     def energy(self) -> tuple[float, float]:
         """Potential and kinetic energy of the current state, computed by MuJoCo."""
         mujoco.mj_forward(self.model, self.data)
@@ -140,6 +137,4 @@ class ControlSystemEnv(MujocoEnv, EzPickle):
 
 def make(name: str, **kwargs: Any) -> gym.Env:
     """``gymnasium.make`` that also takes the seven systems' short names (``"pendulum"``) and lists valid names."""
-    from sb3_achgn.envs.registration import resolve_env_id
-
     return gym.make(resolve_env_id(name), **kwargs)

@@ -3,17 +3,17 @@
 docs/environments.md, "Reward": computed on the state after the step, in [0, 1], exactly 1 at the goal
 (every link upright, at rest, the cart at x = 0). The environments' ``step`` calls this very function
 on the new observation, so the reward of imagined transitions equals the simulator's by construction.
+
+The reward reads observations through :class:`ObservationLayout`, the part of a
+:class:`~sb3_achgn.envs.systems.PhysicsSpec` it needs, so that the systems import the rewards and not the reverse.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any, Literal, Protocol
 
 from sb3_achgn.utils import array_namespace
-
-if TYPE_CHECKING:
-    from sb3_achgn.envs.systems import PhysicsSpec
 
 # dm_control's rewards.tolerance(v, bounds=(0, 0), margin, sigmoid="gaussian", value_at_margin=0.1)
 # is exp(-0.5 * (v / margin * scale)^2) with scale = sqrt(-2 ln 0.1).
@@ -29,7 +29,24 @@ def tolerance(value: Any, margin: float) -> Any:
     return xp.exp(-0.5 * (value / margin * _GAUSSIAN_SCALE) ** 2)
 
 
-def absolute_link_angles(spec: PhysicsSpec, obs: Any) -> tuple[list[Any], list[Any], list[Any]]:
+class ObservationLayout(Protocol):
+    """Where a system's observation vector holds each link's angle and velocity and the cart's position."""
+
+    @property
+    def link_coordinates(self) -> tuple[int, ...]:
+        """Indices of the hinge angles among the generalized coordinates, base to tip."""
+
+    @property
+    def has_cart(self) -> bool: ...
+
+    @property
+    def cart_coordinate(self) -> int | None: ...
+
+    def obs_index(self, kind: Literal["position", "cos", "sin", "velocity"], coordinate: int) -> int:
+        """Position in the observation vector of the entry ``kind`` of generalized coordinate ``coordinate``."""
+
+
+def absolute_link_angles(spec: ObservationLayout, obs: Any) -> tuple[list[Any], list[Any], list[Any]]:
     """Cosines, sines and angular velocities of every link's absolute angle, from observations.
 
     The absolute angle of link i is the sum of the relative joint angles up to it; its cosine and sine
@@ -54,7 +71,7 @@ def absolute_link_angles(spec: PhysicsSpec, obs: Any) -> tuple[list[Any], list[A
     return cos_abs, sin_abs, omega_abs
 
 
-def swing_up_reward(spec: PhysicsSpec, obs: Any, action: Any, next_obs: Any) -> Any:
+def swing_up_reward(spec: ObservationLayout, obs: Any, action: Any, next_obs: Any) -> Any:
     """Reward ``(...)`` of transitions ``obs (..., obs_dim), action (..., act_dim) -> next_obs (..., obs_dim)``.
 
     reward = mean_i(upright_i) * small_velocity [* centered], on ``next_obs``:

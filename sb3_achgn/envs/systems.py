@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal, NamedTuple
 
+from sb3_achgn.envs.rewards import swing_up_reward
 from sb3_achgn.utils import array_namespace
 
 CoordinateKind = Literal["slide", "hinge"]
@@ -179,8 +180,6 @@ class PhysicsSpec:
 
     def reward(self, obs: Any, action: Any, next_obs: Any) -> Any:
         """Batched reward of transitions, numpy or torch: see :func:`sb3_achgn.envs.rewards.swing_up_reward`."""
-        from sb3_achgn.envs.rewards import swing_up_reward
-
         return swing_up_reward(self, obs, action, next_obs)
 
 

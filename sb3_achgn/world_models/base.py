@@ -25,7 +25,9 @@ Shapes (B = batch, T = steps, k = encoder frames, d = latent size of the model):
 Hamiltonian models also have ``hamiltonian(latent (B, d)) -> (B,)``: the learned H at zero action, the very
 function whose gradient moves the latent state in ``step``.
 
-Every model takes ``(obs_dim, act_dim, dt)`` and keyword hyperparameters; ``config`` returns what rebuilds it.
+Every model takes ``(obs_dim, act_dim, dt)`` and keyword hyperparameters, and records the hyperparameters that
+rebuild it with ``_record_config(**keywords)`` in its ``__init__``; ``config`` returns them with the sizes and the
+system, which is what :func:`~sb3_achgn.world_models.save_world_model` writes.
 """
 
 from __future__ import annotations
@@ -166,6 +168,14 @@ class WorldModel(nn.Module, ABC):
         if not (th.isfinite(observations).all() and th.isfinite(actions).all()):
             raise ValueError("the batch contains NaN or inf; check the data source (replay buffer, dataset)")
 
+    def _record_config(self, **hyperparameters: Any) -> None:
+        """Record the keywords that rebuild this model, as the constructor took them, for :attr:`config`.
+
+        Sequences are kept as lists and mappings as dicts, so a config comes back equal from JSON, YAML and
+        ``torch.load(weights_only=True)``; keywords that cannot be saved (callables) are left out by the caller.
+        """
+        self._config = {key: _plain(value) for key, value in hyperparameters.items()}
+
     @property
     def config(self) -> dict[str, Any]:
         """Everything :func:`sb3_achgn.world_models.make_world_model` needs to rebuild this model."""
@@ -177,3 +187,12 @@ class WorldModel(nn.Module, ABC):
             "system": self.physics_spec.name if self.physics_spec is not None else None,
             "kwargs": dict(self._config),
         }
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with tuples as lists and mappings as dicts, recursively: what every serializer gives back."""
+    if isinstance(value, list | tuple):
+        return [_plain(item) for item in value]
+    if isinstance(value, dict):
+        return {key: _plain(item) for key, item in value.items()}
+    return value

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch as th
 
 from sb3_achgn.envs.systems import PhysicsSpec
@@ -38,11 +36,7 @@ class MLPDynamics(WorldModel):
         residual: bool = False,
     ) -> None:
         super().__init__(obs_dim, act_dim, dt, physics_spec)
-        self._config: dict[str, Any] = {
-            "hidden_sizes": tuple(hidden_sizes),
-            "activation": activation,
-            "residual": residual,
-        }
+        self._record_config(hidden_sizes=hidden_sizes, activation=activation, residual=residual)
         self.residual = residual
         self.net = mlp(obs_dim + act_dim, obs_dim, tuple(hidden_sizes), activation)
 

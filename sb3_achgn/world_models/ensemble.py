@@ -117,14 +117,14 @@ class WorldModelEnsemble(WorldModel):
         self.use_bootstrap = bootstrap
         self.decoding = first.decoding
         self.default_learning_rate = first.default_learning_rate
-        self._config = {
-            "member": member,
-            "ensemble_size": ensemble_size,
-            "n_elites": n_elites,
-            "bootstrap": bootstrap,
-            "seed": seed,
-            "member_kwargs": first.config["kwargs"],
-        }
+        self._record_config(
+            member=member,
+            ensemble_size=ensemble_size,
+            n_elites=n_elites,
+            bootstrap=bootstrap,
+            seed=seed,
+            member_kwargs=first.config["kwargs"],
+        )
         parameters, buffers = stack_module_state(members)
         self.members = copy.deepcopy(first)
         for name, value in parameters.items():

@@ -16,9 +16,7 @@ One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names i
 
 from __future__ import annotations
 
-import inspect
 import math
-from typing import Any
 
 import torch as th
 from torch import nn
@@ -154,9 +152,15 @@ class HamiltonianGenerativeNetwork(WorldModel):
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
         if (action_norm and action_mode != "embedding") or (contrastive and n_encoder_frames != 1):
             raise ValueError("the action-norm constraint needs action_mode='embedding'; contrastive needs 1 frame")
-        # Every keyword from latent_dim on, as passed: what `config` needs to rebuild the model.
-        arguments = locals()
-        self._config: dict[str, Any] = {key: arguments[key] for key in _KEYWORDS}
+        self._record_config(
+            latent_dim=latent_dim, hidden_sizes=hidden_sizes, hamiltonian_sizes=hamiltonian_sizes,
+            activation=activation, hamiltonian_activation=hamiltonian_activation, action_mode=action_mode,
+            action_embedding=action_embedding, decoding=decoding, learn_dt=learn_dt, dt_init=dt_init,
+            time_scale=time_scale, action_init_scale=action_init_scale, integrator=integrator,
+            hamiltonian_gradient=hamiltonian_gradient, k_reconstruction=k_reconstruction, poisson=poisson,
+            k_poisson=k_poisson, action_norm=action_norm, k_action=k_action, contrastive=contrastive,
+            k_contrastive=k_contrastive, geco_kwargs=geco_kwargs, n_encoder_frames=n_encoder_frames,
+        )  # fmt: skip
         self.latent_dim, self.action_mode, self.integrator = latent_dim, action_mode, integrator
         self.time_scale = time_scale
         self.action_embedding_form, self.decoding = action_embedding, decoding
@@ -309,23 +313,16 @@ class HamiltonianGenerativeNetwork(WorldModel):
         return loss, metrics
 
 
-# The hyperparameters: every keyword after (self, obs_dim, act_dim, dt, physics_spec).
-_KEYWORDS = tuple(inspect.signature(HamiltonianGenerativeNetwork.__init__).parameters)[5:]
-
-
-def _register() -> None:
-    register_world_model("achgn", HamiltonianGenerativeNetwork)
-    register_world_model("achgn_star", HamiltonianGenerativeNetwork, learn_dt=True)
-    register_world_model("hgn", HamiltonianGenerativeNetwork, action_mode="none")
-    register_world_model("inp_hgn", HamiltonianGenerativeNetwork, action_mode="hamiltonian")
-    # The paper's eq. 3 as written, decoded absolutely: the rows that reproduce its Table 2.
-    paper = {"action_embedding": "paper", "decoding": "absolute"}
-    register_world_model("achgn_paper", HamiltonianGenerativeNetwork, **paper)
-    register_world_model("achgn_star_paper", HamiltonianGenerativeNetwork, learn_dt=True, **paper)
-    register_world_model("achgn_poiss", HamiltonianGenerativeNetwork, poisson=True)
-    register_world_model("achgn_act", HamiltonianGenerativeNetwork, action_norm=True)
-    register_world_model("achgn_contr", HamiltonianGenerativeNetwork, contrastive=True)
-    register_world_model("achgn_all", HamiltonianGenerativeNetwork, poisson=True, action_norm=True, contrastive=True)
-
-
-_register()
+register_world_model("achgn", HamiltonianGenerativeNetwork)
+register_world_model("achgn_star", HamiltonianGenerativeNetwork, learn_dt=True)
+register_world_model("hgn", HamiltonianGenerativeNetwork, action_mode="none")
+register_world_model("inp_hgn", HamiltonianGenerativeNetwork, action_mode="hamiltonian")
+# The paper's eq. 3 as written, decoded absolutely: the rows that reproduce its Table 2.
+register_world_model("achgn_paper", HamiltonianGenerativeNetwork, action_embedding="paper", decoding="absolute")
+register_world_model(
+    "achgn_star_paper", HamiltonianGenerativeNetwork, learn_dt=True, action_embedding="paper", decoding="absolute"
+)
+register_world_model("achgn_poiss", HamiltonianGenerativeNetwork, poisson=True)
+register_world_model("achgn_act", HamiltonianGenerativeNetwork, action_norm=True)
+register_world_model("achgn_contr", HamiltonianGenerativeNetwork, contrastive=True)
+register_world_model("achgn_all", HamiltonianGenerativeNetwork, poisson=True, action_norm=True, contrastive=True)

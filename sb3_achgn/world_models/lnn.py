@@ -145,14 +145,15 @@ class LagrangianNetwork(WorldModel):
                 rotation[entry.coordinate, j, partner] = -1.0 if entry.kind == "cos" else 1.0
         self.register_buffer("_trig_rotation", rotation, persistent=False)
         self.register_buffer("_trig_shift", shift, persistent=False)
-        self._config = {
-            "hidden_sizes": [int(h) for h in hidden_sizes],
-            "activation": activation,
-            "epsilon": self.epsilon,
-            "diagonal_shift": self.diagonal_shift,
-            "loss_type": loss_type,
-            "substeps": self.substeps,
-        }
+        self._record_config(
+            n_encoder_frames=n_encoder_frames,
+            hidden_sizes=[int(h) for h in hidden_sizes],
+            activation=activation,
+            epsilon=self.epsilon,
+            diagonal_shift=self.diagonal_shift,
+            loss_type=loss_type,
+            substeps=self.substeps,
+        )
 
     # -- the Lagrangian ------------------------------------------------------------------------------------------
     def trig(self, q: th.Tensor) -> th.Tensor:

@@ -8,6 +8,7 @@ import gymnasium as gym
 
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
 from sb3_achgn.world_models.base import WorldModel
+from sb3_achgn.world_models.spaces import check_spaces
 
 WORLD_MODELS: dict[str, tuple[type[WorldModel], dict[str, Any]]] = {}
 """name -> (class, preset keyword arguments); presets are overridden by the caller's keywords."""
@@ -22,18 +23,22 @@ class WorldModelUnavailableError(ValueError):
 
 
 def register_world_model(name: str, cls: type[WorldModel], **preset: Any) -> None:
+    """Make ``cls`` buildable as ``name``, with ``preset`` keywords under the caller's.
+
+    Each model module calls this at its end, once per name, so that importing the module registers its models
+    (one class can serve several names: ``achgn``, ``hgn`` and ``inp_hgn`` are presets of one network).
+    """
     WORLD_MODELS[name] = (cls, preset)
 
 
 def world_model_class(name: str) -> tuple[type[WorldModel], dict[str, Any]]:
+    """The class and preset keywords registered as ``name``; :class:`UnknownWorldModelError` lists the valid names."""
     if name not in WORLD_MODELS:
         raise UnknownWorldModelError(f"Unknown world model {name!r}. Valid names: {', '.join(WORLD_MODELS)}.")
     return WORLD_MODELS[name]
 
 
 def _from_env(env: gym.Env) -> tuple[int, int, float, PhysicsSpec | None]:
-    from sb3_achgn.world_models.spaces import check_spaces
-
     obs_dim, act_dim = check_spaces(env.observation_space, env.action_space)
     unwrapped = env.unwrapped
     dt = float(getattr(unwrapped, "dt", 0.0) or 0.0)

@@ -20,6 +20,7 @@ import torch as th
 from tqdm.auto import tqdm
 
 from sb3_achgn.data.dataset import Windows
+from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.ensemble import WorldModelEnsemble
 from sb3_achgn.world_models.evaluation import evaluate
@@ -57,8 +58,8 @@ class TrainerConfig:
     """Seeds batch sampling and the encoder noise."""
     device: str = "cpu"
     """Torch device for the model and batches."""
-    progress_bar: bool = True
-    """Show a tqdm progress bar."""
+    progress_bar: bool | None = None
+    """Show a tqdm progress bar; None: where someone watches, on a terminal (:func:`sb3_achgn.utils.show_progress`)."""
     tensorboard_log: str | None = None
     """Folder for TensorBoard event files (``world_model/<metric>``), or None."""
 
@@ -115,6 +116,11 @@ class WorldModelTrainer:
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(self.config.tensorboard_log)
+
+    @property
+    def shows_progress(self) -> bool:
+        """Whether ``fit`` and ``refit`` draw a progress bar: ``progress_bar``, or where it is None, a terminal's."""
+        return show_progress() if self.config.progress_bar is None else self.config.progress_bar
 
     def _state(self) -> dict[str, Any]:
         return copy.deepcopy({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()})
@@ -303,7 +309,7 @@ class WorldModelTrainer:
             best_step, best_state = 0, self._state()
         bad_evals, stopped_early, step = 0, False, 0
         history: list[dict[str, Any]] = []
-        bar = tqdm(range(1, steps + 1), desc=f"{self.model.name}", disable=not self.config.progress_bar)
+        bar = tqdm(range(1, steps + 1), desc=f"{self.model.name}", disable=not self.shows_progress)
         for step in bar:
             try:
                 metrics = self.train_step(*self._batch(observations, actions, rng))
