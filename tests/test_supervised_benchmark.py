@@ -4,15 +4,24 @@ import csv
 import re
 import shutil
 import statistics
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
 
-from sb3_achgn.benchmarks import supervised
+from sb3_achgn.benchmarks import protocol, supervised
 from sb3_achgn.benchmarks import supervised_results as results
 from sb3_achgn.data import generate_trajectories
-from sb3_achgn.world_models import PAPER_MODELS, REGULARIZED_MODELS, UnknownWorldModelError, evaluate, load_world_model
+from sb3_achgn.utils.cli import preset_cli
+from sb3_achgn.world_models import (
+    PAPER_MODELS,
+    REGULARIZED_MODELS,
+    TrainerConfig,
+    UnknownWorldModelError,
+    evaluate,
+    load_world_model,
+    make_world_model,
+)
 
 SYSTEMS, MODELS = ["pendulum", "cartpole"], ["dnn", "achgn"]
 # Smoke preset, smaller still: 8 x 200 training trajectories, 40 test windows from 8 test trajectories, 10 steps.
@@ -68,7 +77,7 @@ def parse_table(markdown):
         cells = [cell.strip() for cell in line.strip("|").split("|")]
         if cells[0] == "model":  # the wall-clock table starts
             break
-        matches = [re.fullmatch(r"(\S+) ± (\S+) \((\S+)\)", cell) for cell in cells[1:]]
+        matches = [re.fullmatch(r"(\S+) ± (\S+) \((\S+)\)( [†‡])?", cell) for cell in cells[1:]]
         table[cells[0]] = {
             model: (float(m[1]), float(m[2]), None if m[3] == "—" else float(m[3]))
             for model, m in zip(header[1:], matches, strict=True)
@@ -104,7 +113,7 @@ def test_checkpoint_reproduces_the_reported_mae(smoke):
     _, output = smoke
     row = next(r for r in read_csv(output / "results.csv") if r["system"] == "cartpole" and r["model"] == "achgn")
     model = load_world_model(output / "models" / "cartpole_achgn.pt", name="achgn", system="cartpole")
-    held_out = generate_trajectories("cartpole", 8, 200, seed=0 + supervised.TEST_SEED_OFFSET)
+    held_out = generate_trajectories("cartpole", 8, 200, seed=0 + protocol.TEST_SEED_OFFSET)
     result = evaluate(model, held_out.test_windows(40, 32, seed=0))
     assert result.n_windows == int(row["n_windows"])
     assert result.mae == pytest.approx(float(row["mae"]), rel=1e-9)
@@ -158,22 +167,96 @@ def test_model_groups_and_paper_numbers():
     for model in PAPER_MODELS:
         mean = statistics.fmean(results.PAPER_TABLE2[system][model] for system in results.PAPER_TABLE2)
         assert mean == pytest.approx(results.PAPER_OVERALL[model], abs=6e-4)
-        assert results.paper_overall(model, list(results.PAPER_TABLE2)) == results.PAPER_OVERALL[model]
-    assert results.paper_overall("achgn_all", ["pendulum"]) is None
+    # Over fewer systems the paper's overall is the mean of Table 2's rows, by hand: DNN pendulum 0.039, acrobot 0.908.
+    assert results.paper_overall("dnn", ["pendulum", "acrobot"]) == pytest.approx((0.039 + 0.908) / 2, abs=1e-15)
+    assert results.paper_overall("achgn_star", ["cart3pole"]) == 0.304
+    assert results.paper_overall("achgn_all", ["pendulum"]) is None  # Table 3 has overall numbers only
+    assert results.paper_overall("achgn_all", list(results.PAPER_TABLE2)) == 0.346
     # The paper's own forms carry its numbers; our defaults' rows too, under the paper's model names.
     assert results.paper_mae("cartpole", "achgn_paper") == results.PAPER_TABLE2["cartpole"]["achgn"] == 0.100
-    assert results.paper_overall("achgn_star_paper", list(results.PAPER_TABLE2)) == results.PAPER_OVERALL["achgn_star"]
+    assert results.paper_overall("achgn_star_paper", ["reacher", "pendulum"]) == pytest.approx((0.070 + 0.010) / 2)
     assert results.paper_mae("cartpole", "dnn_residual") is None
 
 
-def test_every_preset_field_is_a_flag_with_help():
-    parser = supervised.build_parser()
-    flags = {action.dest: action for action in parser._actions}
-    docs = supervised.field_docs(supervised.CpuPreset)
-    for name in supervised.PRESETS:
-        assert supervised.PRESETS[name]().gradient_steps > 0
-    for field in fields(supervised.CpuPreset):
-        assert field.name in flags and field.name in docs and docs[field.name] in flags[field.name].help
+def test_overall_of_known_rows_and_its_interval():
+    """The overall row: the mean MAE over systems, its CI the root-sum-square of theirs over their number."""
+    rows = [
+        {"system": "pendulum", "model": "dnn", "mae": 1.0, "ci95": 0.3},
+        {"system": "acrobot", "model": "dnn", "mae": 2.0, "ci95": 0.4},
+    ]
+    summary = results.overall(rows, ["pendulum", "acrobot"], ["dnn"])["dnn"]
+    assert summary["mae"] == 1.5 and summary["ci95"] == pytest.approx(0.25, rel=1e-12)  # sqrt(0.09 + 0.16) / 2
+    assert summary["paper_mae"] == pytest.approx((0.039 + 0.908) / 2)
+
+
+def test_the_table_names_its_interval(smoke):
+    _, output = smoke
+    markdown = (output / "table.md").read_text()
+    table_end = markdown.index("| overall |")
+    assert markdown.index(results.MAE_CI) > table_end  # under the MAE table
+    assert "normal 95 % confidence interval over the test windows" in results.MAE_CI
+    assert "root-sum-square" in results.MAE_CI
+
+
+def test_runs_with_nonfinite_steps_are_marked(tmp_path, monkeypatch):
+    """The DNN's loss is NaN every third step, AC-HGN's always: statuses nonfinite and diverged in the CSV, † and ‡
+    in the table, counted per model."""
+
+    def sometimes_nan(name, **kwargs):
+        model = make_world_model(name, **kwargs)
+        loss, calls = model.loss, []
+
+        def flaky(observations, actions):
+            calls.append(None)
+            value, metrics = loss(observations, actions)
+            return (value * float("nan"), metrics) if name == "achgn" or len(calls) % 3 == 0 else (value, metrics)
+
+        model.loss = flaky
+        return model
+
+    monkeypatch.setattr(protocol, "make_world_model", sometimes_nan)
+    report = run(tmp_path, ["pendulum"], ["dnn", "achgn"], "--max-consecutive-failures", "5")
+    rows = {row["model"]: row for row in read_csv(tmp_path / "results.csv")}
+    assert int(rows["dnn"]["nonfinite_steps"]) > 0 and rows["dnn"]["status"] == "nonfinite"
+    assert rows["achgn"]["status"] == "diverged" and rows["achgn"]["steps"] == ""
+    assert [row["status"] for row in report["rows"]] == ["nonfinite", "diverged"]
+    markdown = (tmp_path / "table.md").read_text()
+    assert re.search(r"\| pendulum \| \S+ ± \S+ \(\S+\) † \| \S+ ± \S+ \(\S+\) ‡ \|", markdown)
+    assert "†: " + results.STATUSES["nonfinite"] in markdown and "‡: " + results.STATUSES["diverged"] in markdown
+    lines = {line.split("|")[1].strip(): line.strip("|").split("|") for line in markdown.splitlines() if "|" in line}
+    for model, nonfinite, diverged in [("dnn", "1", "0"), ("achgn", "0", "1")]:
+        cells = {key.strip(): value.strip() for key, value in zip(lines["model"], lines[model], strict=True)}
+        assert cells["runs with non-finite steps"] == nonfinite and cells["diverged"] == diverged
+
+    # A results.csv written before the status existed (ok despite non-finite steps) reads as nonfinite on resume.
+    text = (tmp_path / "results.csv").read_text()
+    (tmp_path / "results.csv").write_text(text.replace(",nonfinite\n", ",ok\n"))
+    assert ",ok\n" in (tmp_path / "results.csv").read_text()
+    resumed = run(tmp_path, ["pendulum"], ["dnn", "achgn"], "--max-consecutive-failures", "5", "--resume")
+    assert [row["status"] for row in resumed["rows"]] == ["nonfinite", "diverged"]
+
+
+def test_every_protocol_field_is_a_flag_with_help(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        supervised.main(["--help"])
+    assert exit_info.value.code == 0
+    help_text = capsys.readouterr().out
+    names = [f.name for f in fields(protocol.SupervisedProtocol) if f.name != "trainer"]
+    names += [f.name for f in fields(TrainerConfig)]
+    for name in names:  # the trainer's fields too, without a prefix: --gradient-steps, not --protocol.trainer...
+        assert re.search(f"--{name.replace('_', '-')}[ ,]", help_text), name
+    for flag in ("--preset", "--systems", "--models", "--resume", "--world-model-kwargs", "--jobs", "--no-progress"):
+        assert flag in help_text
+    assert "Training trajectories per system" in help_text  # a field's docstring is its help
+    # A preset is an instance: its values are the defaults, a flag changes one field and leaves the others.
+    name, args = preset_cli(
+        supervised.SupervisedArgs, supervised.CLI_PRESETS, "cpu", ["--preset", "smoke", "--gradient-steps", "7"],
+        "supervised", "",
+    )  # fmt: skip
+    assert name == "smoke" and args.protocol.trainer.gradient_steps == 7
+    assert replace(args.protocol, trainer=protocol.SMOKE.trainer) == protocol.SMOKE
+    assert args.protocol.trainer == replace(protocol.SMOKE.trainer, gradient_steps=7)
+    assert protocol.PRESETS["paper"].trainer.gradient_steps == 100_000 and protocol.CPU.trainer.patience == 4
 
 
 def test_energy_diagnostic_of_the_hamiltonian_models(tmp_path):
@@ -195,13 +278,19 @@ def test_energy_diagnostic_of_the_hamiltonian_models(tmp_path):
 
 
 def test_whole_range_data_swing_and_paper_data_rest():
-    preset = supervised.SmokePreset(train_trajectories=4, length=50, test_trajectories=4, test_length=50)
-    paper = supervised.make_data("pendulum", preset)
-    whole = supervised.make_data(
-        "pendulum", supervised.SmokePreset(**{**preset.__dict__, "initial_states": "whole_range"})
-    )
+    preset = replace(protocol.SMOKE, train_trajectories=4, length=50, test_trajectories=4, test_length=50)
+    paper = protocol.make_data("pendulum", preset)
+    whole = protocol.make_data("pendulum", replace(preset, initial_states="whole_range"))
     # cos q of the first observation: about -1 at rest below the pivot; spread over [-1, 1] on the whole range
     assert np.all(paper.test.observations[:, 0, 0] < -0.99)
     assert whole.test.observations[:, 0, 0].min() < 0 < whole.test.observations[:, 0, 0].max()
     with pytest.raises(ValueError, match="distribution must be one of"):
-        supervised.make_data("pendulum", supervised.SmokePreset(initial_states="everywhere"))
+        protocol.make_data("pendulum", replace(protocol.SMOKE, initial_states="everywhere"))
+
+
+def test_resume_accepts_settings_written_before_the_trainer_fields_were_flags():
+    settings = {"preset": "smoke", **protocol.SMOKE.settings()}
+    older = {key: value for key, value in settings.items() if key not in ("weight_decay", "max_grad_norm")}
+    assert supervised.same_settings(older, settings)  # the runs had the trainer's defaults
+    assert not supervised.same_settings(older, {**settings, "max_grad_norm": 1.0})
+    assert not supervised.same_settings({**older, "gradient_steps": 41}, settings)

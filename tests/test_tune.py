@@ -1,6 +1,7 @@
 """The tuner (``python -m sb3_achgn.tune``): studies end to end on tiny budgets, shared storages, clear errors.
 
-Trials run on the smoke preset shortened to 20 gradient steps (validation at 10 and 20), about a second each.
+Trials run on the smoke preset shortened to 20 gradient steps (validation at 10 and 20), about a second each;
+the study that prunes runs 40 (validation at 10, 20, 30 and 40: the pruner's warm-up is three evaluations).
 The PostgreSQL tests start a throwaway server on loopback from Debian's ``postgresql`` package (``make test``
 installs it where it can) and are skipped, with the reason printed, where its binaries or a driver are missing.
 """
@@ -8,7 +9,6 @@ installs it where it can) and are skipped, with the reason printed, where its bi
 from __future__ import annotations
 
 import csv
-import functools
 import glob
 import os
 import pwd
@@ -28,11 +28,23 @@ from optuna.trial import TrialState
 
 from sb3_achgn.benchmarks.supervised import read_world_model_kwargs
 from sb3_achgn.dyna import ACHGNDyna
-from sb3_achgn.tune import SearchSpace, StorageError, main, open_storage, world_model_entry
+from sb3_achgn.tune import (
+    CONSTRAINTS,
+    SearchSpace,
+    StorageError,
+    TuneError,
+    main,
+    make_pruner,
+    open_storage,
+    sampler_seed,
+    world_model_entry,
+)
 from sb3_achgn.tune import objectives as objectives_module
-from sb3_achgn.world_models import TrainerConfig, make_world_model
+from sb3_achgn.tune.presets import FIELD_HELP, PRESETS, preset_fields
+from sb3_achgn.tune.tuner import make_preset
+from sb3_achgn.world_models import make_world_model
 
-TINY = ["--env", "pendulum", "--preset", "smoke", "--set", "gradient_steps=20", "--set", "eval_every=10"]
+TINY = ["--env", "pendulum", "--preset", "smoke", "--gradient-steps", "20", "--eval-every", "10"]
 """Trials of about a second: the smoke data, 20 gradient steps, validation at steps 10 and 20."""
 ENV_ID = "sb3_achgn/Pendulum-v0"
 
@@ -73,14 +85,48 @@ def test_the_variant_follows_from_the_constraints_switched_on(on: tuple[str, ...
 def test_ranges_are_log_uniform_around_the_papers_values():
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     trial = study.ask()
-    SearchSpace(k_reconstruction=True, nu=True).suggest(trial)
+    SearchSpace(switches=False, k_reconstruction=True, nu=True).suggest(trial)
     ranges = {name: (d.low, d.high, d.log) for name, d in trial.distributions.items() if hasattr(d, "low")}
     assert ranges["k_poisson"] == pytest.approx((0.001, 0.1, True))
     assert ranges["k_action"] == pytest.approx((0.5, 50.0, True))
     assert ranges["k_contrastive"] == pytest.approx((1e-6, 1e-4, True))
     assert ranges["k_reconstruction"] == pytest.approx((0.002, 0.2, True))
     assert ranges["nu"] == pytest.approx((0.01, 1.0, True))
-    assert {"poisson", "action_norm", "contrastive"} <= set(trial.distributions)
+    assert not {"poisson", "action_norm", "contrastive"} & set(trial.distributions)  # always on: no switch
+
+
+def test_a_threshold_is_sampled_only_when_its_constraint_is_on():
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    seen = set()
+    for _ in range(40):
+        trial = study.ask()
+        kwargs = SearchSpace().suggest(trial)
+        for constraint in CONSTRAINTS.values():
+            on = trial.params[constraint.switch]
+            assert (constraint.threshold in trial.params) == on == (constraint.threshold in kwargs)
+            seen.add((constraint.switch, on))
+        study.tell(trial, 0.0)
+    assert len(seen) == 2 * len(CONSTRAINTS)  # each switch was seen on and off
+
+
+def test_the_pruner_waits_for_its_warm_up():
+    """Warm-up 30: a trial far worse than the median is not pruned at steps 10 and 20, and is at 30."""
+    study = optuna.create_study(pruner=make_pruner(n_startup_trials=1, n_warmup_steps=30))
+    good = study.ask()
+    for step in (10, 20, 30):
+        good.report(1.0, step)
+    study.tell(good, 1.0)
+    bad = study.ask()
+    decisions = []
+    for step in (10, 20, 30):
+        bad.report(100.0, step)
+        decisions.append(bad.should_prune())
+    assert decisions == [False, False, True]
+
+
+def test_a_resumed_study_gets_a_new_sampler_seed():
+    assert sampler_seed(7, 0) == 7  # a new study: the seed given
+    assert len({sampler_seed(7, 0), sampler_seed(7, 2), sampler_seed(7, 3), sampler_seed(8, 2)}) == 4
 
 
 # -- a study end to end ------------------------------------------------------------------------------------------
@@ -101,10 +147,8 @@ def test_a_study_prunes_records_failures_and_writes_the_best(
 
     monkeypatch.setattr(objectives_module, "make_world_model", make_failing_model)
     # Trial 3 gives up after 5 NaN steps, before its first validation at step 10 could prune it instead.
-    impatient = functools.partial(TrainerConfig, max_consecutive_failures=5)
-    monkeypatch.setattr(objectives_module, "TrainerConfig", impatient)
-    output = tmp_path / "run"
-    argv = [*TINY, "--n-trials", "8", "--pruner-startup-trials", "1", "--seed", "3", "--output", str(output)]
+    argv = [*TINY, "--gradient-steps", "40", "--max-consecutive-failures", "5", "--n-trials", "8"]
+    argv += ["--pruner-startup-trials", "1", "--seed", "3", "--output", str(output := tmp_path / "run")]
     result = main([*argv, "--no-progress"])
     study = load(str(output / "study.log"), "pendulum-mae")
     counts = states(study)
@@ -114,10 +158,11 @@ def test_a_study_prunes_records_failures_and_writes_the_best(
     reasons = [trial.user_attrs.get("fail_reason", "") for trial in study.trials if trial.state == TrialState.FAIL]
     assert reasons[0].startswith("TrainingDivergedError") and "non-finite" in reasons[0]
     assert reasons[1] == "RuntimeError: injected failure"
-    pruned = [trial for trial in study.trials if trial.state == TrialState.PRUNED]
-    assert all(trial.intermediate_values and set(trial.intermediate_values) <= {10, 20} for trial in pruned)
-    complete = [trial for trial in study.trials if trial.state == TrialState.COMPLETE]
-    assert all(set(trial.intermediate_values) == {10, 20} for trial in complete)
+    trained = [trial for trial in study.trials if "same_as" not in trial.user_attrs]
+    pruned = [trial for trial in trained if trial.state == TrialState.PRUNED]
+    assert pruned and all(set(trial.intermediate_values) in ({10, 20, 30}, {10, 20, 30, 40}) for trial in pruned)
+    complete = [trial for trial in trained if trial.state == TrialState.COMPLETE]
+    assert all(set(trial.intermediate_values) == {10, 20, 30, 40} for trial in complete)
 
     # The best trial, printed and written as a zoo entry that ACHGNDyna and the supervised benchmark take as is.
     best = study.best_trial
@@ -144,7 +189,7 @@ def test_a_study_prunes_records_failures_and_writes_the_best(
     assert [row["state"] for row in rows] == [trial.state.name for trial in study.trials]
 
     # The same flags resume the study; other settings are refused.
-    main([*argv[:-4], "--n-trials", "1", "--output", str(output), "--no-progress"])
+    main([*argv[:-2], "--n-trials", "1", "--output", str(output), "--no-progress"])
     assert len(load(str(output / "study.log"), "pendulum-mae").trials) == 9
     with pytest.raises(SystemExit):
         main([*argv, "--tune-nu", "--no-progress"])
@@ -152,15 +197,74 @@ def test_a_study_prunes_records_failures_and_writes_the_best(
 
 
 def test_the_return_objective_reports_each_evaluation(tmp_path: Path):
-    argv = ["--env", "pendulum", "--objective", "return", "--preset", "smoke", "--set", "n_timesteps=200"]
-    argv += ["--set", "n_evaluations=2", "--n-trials", "2", "--output", str(tmp_path), "--no-progress"]
+    argv = ["--env", "pendulum", "--objective", "return", "--preset", "smoke", "--n-timesteps", "200"]
+    argv += ["--n-evaluations", "2", "--n-trials", "2", "--always-on", "--output", str(tmp_path), "--no-progress"]
     result = main(argv)
     trials = result.study.trials
     assert [trial.state for trial in trials] == [TrialState.COMPLETE] * 2
-    assert all(set(trial.intermediate_values) == {100, 200} for trial in trials)
+    assert all(set(trial.intermediate_values) == {1, 2} for trial in trials)  # rl_zoo3's: the evaluation's number
     assert result.study.direction == optuna.study.StudyDirection.MAXIMIZE
     entry = yaml.safe_load((tmp_path / "best.yml").read_text())[ENV_ID]
     assert entry["world_model"] == result.best.user_attrs["world_model"]
+
+
+def test_resuming_with_the_same_command_does_not_replay_trials(tmp_path: Path):
+    """The same command twice: the second run's trials are new ones, not the first run's again."""
+    argv = [*TINY, "--always-on", "--n-trials", "2", "--seed", "0", "--output", str(tmp_path), "--no-progress"]
+    main(argv)
+    main(argv)
+    trials = load(str(tmp_path / "study.log"), "pendulum-mae").trials
+    assert len(trials) == 4
+    params = [tuple(sorted(trial.params.items())) for trial in trials]
+    assert len(set(params)) == 4, params  # continuous thresholds: a repeat would be a replay
+    assert trials[0].user_attrs["sampler_seed"] == 0 and trials[2].user_attrs["sampler_seed"] == sampler_seed(0, 2)
+
+
+def test_a_configuration_is_trained_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """With the Poisson constraint off a trial has no other parameter; its repeats reuse the first one's value."""
+    built = []
+
+    def counting(name, **kwargs):
+        built.append(name)
+        return make_world_model(name, **kwargs)
+
+    monkeypatch.setattr(objectives_module, "make_world_model", counting)
+    argv = [*TINY, "--constraints", "poisson", "--n-trials", "6", "--seed", "1", "--output", str(tmp_path)]
+    study = main([*argv, "--no-progress"]).study
+    params = [tuple(sorted(trial.params.items())) for trial in study.trials]
+    assert len(built) == len(set(params)) < len(study.trials)  # each configuration trained once, and repeats came
+    by_number = {trial.number: trial for trial in study.trials}
+    repeats = [trial for trial in study.trials if "same_as" in trial.user_attrs]
+    for trial in repeats:
+        twin = by_number[trial.user_attrs["same_as"]]
+        assert twin.number < trial.number and twin.params == trial.params == {"poisson": False}
+        assert trial.state == twin.state and trial.value == twin.value
+    with (tmp_path / "trials.csv").open() as file:
+        rows = list(csv.DictReader(file))
+    assert {row["number"]: row["same_as"] for row in rows if row["same_as"]} == {
+        str(trial.number): str(trial.user_attrs["same_as"]) for trial in repeats
+    }
+
+
+def test_running_trials_of_killed_workers_are_failed_on_resume(tmp_path: Path):
+    """A journal has no heartbeat: a running trial whose worker process on this host is gone is failed."""
+    storage_path = str(tmp_path / "study.log")
+    study = optuna.create_study(storage=open_storage(storage_path), study_name="pendulum-mae")
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    alive = subprocess.Popen(["sleep", "120"])
+    try:
+        workers = [f"{socket.gethostname()}:{dead.pid}", f"{socket.gethostname()}:{alive.pid}", "elsewhere:1"]
+        for worker in workers:
+            study.ask().set_user_attr("worker", worker)
+        main([*TINY, "--n-trials", "1", "--output", str(tmp_path), "--no-progress"])
+        trials = load(storage_path, "pendulum-mae").trials
+        assert [trial.state for trial in trials[:3]] == [TrialState.FAIL, TrialState.RUNNING, TrialState.RUNNING]
+        assert trials[0].user_attrs["fail_reason"] == f"stale: its worker {workers[0]} is gone"
+        assert trials[3].state in (TrialState.COMPLETE, TrialState.PRUNED)
+    finally:
+        alive.kill()
+        alive.wait()
 
 
 # -- several processes, one study --------------------------------------------------------------------------------
@@ -230,6 +334,7 @@ def test_two_processes_share_one_study(storage: str, tmp_path: Path):
     """Each worker runs its --n-trials; together they run the sum, each trial once, with their own seeds."""
     name, per_worker = f"shared-{os.getpid()}", 2
     common = [*TINY, "--n-trials", str(per_worker), "--storage", storage, "--study-name", name, "--no-progress"]
+    common += ["--always-on"]  # continuous parameters only: equal ones could only come from a trial run twice
     workers = [
         subprocess.Popen(
             [sys.executable, "-m", "sb3_achgn.tune", *common, "--seed", str(seed), "--output", tmp_path / str(seed)],
@@ -252,6 +357,18 @@ def test_two_processes_share_one_study(storage: str, tmp_path: Path):
     assert len({tuple(sorted(trial.params.items())) for trial in trials}) == len(trials)  # no trial run twice
 
 
+@pytest.mark.parametrize("objective", ["mae", "return"])
+def test_every_preset_field_is_a_flag_with_help(objective: str, capsys: pytest.CaptureFixture[str]):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--objective", objective, "--help"])
+    assert exit_info.value.code == 0
+    help_text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    for name in preset_fields(PRESETS[objective]["smoke"]):
+        flag = "--preset-seed" if name == "seed" else f"--{name.replace('_', '-')}"  # --seed is the sampler's
+        assert f"{flag} " in help_text and FIELD_HELP[objective][name] in help_text, name
+    assert "--set" not in help_text
+
+
 # -- clear errors ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("argv", "message"),
@@ -262,8 +379,9 @@ def test_two_processes_share_one_study(storage: str, tmp_path: Path):
         (["--storage", "nosuchdb://host/db"], "unknown database dialect 'nosuchdb'"),
         (["--storage", "sqlite:////no/such/folder/study.db"], "cannot open the database: unable to open"),
         (["--preset", "huge"], "Unknown preset 'huge' for --objective mae; valid: smoke, fast, cpu, paper"),
-        (["--set", "gradient_step=5"], "Unknown preset field 'gradient_step'"),
-        (["--set", "gradient_steps=many"], "Preset field gradient_steps takes int, got 'many'"),
+        (["--gradient-step", "5"], "unrecognized arguments: --gradient-step 5"),
+        (["--gradient-steps", "many"], "argument --gradient-steps: invalid int value: 'many'"),
+        (["--objective", "return", "--val-windows", "5"], "unrecognized arguments: --val-windows 5"),
         (["--constraints", "poison"], "Unknown constraint(s) poison"),
     ],
 )
@@ -275,6 +393,20 @@ def test_bad_arguments_give_clear_errors(
     assert exit_info.value.code == 2
     error = capsys.readouterr().err
     assert message in error and "Traceback" not in error
+
+
+def test_preset_overrides_from_python_are_checked():
+    preset = make_preset("mae", "smoke", {"gradient_steps": 7, "learning_rate": 1, "val_windows": 10})
+    assert preset.trainer.gradient_steps == 7 and preset.trainer.learning_rate == 1 and preset.val_windows == 10
+    assert preset.trainer.batch_size == PRESETS["mae"]["smoke"].trainer.batch_size  # the others: the preset's
+    for overrides, message in [
+        ({"gradient_step": 5}, "Unknown preset field 'gradient_step'"),
+        ({"gradient_steps": "many"}, "Preset field gradient_steps takes int, got 'many'"),
+        ({"gradient_steps": True}, "Preset field gradient_steps takes int, got True"),
+        ({"val_windows": None}, "Preset field val_windows takes int, got None"),
+    ]:
+        with pytest.raises(TuneError, match=message):
+            make_preset("mae", "smoke", overrides)
 
 
 def test_an_unreachable_database_is_named_without_its_password():

@@ -1,3 +1,3 @@
-from sb3_achgn.tune.tuner import main
+from sb3_achgn.tune.cli import main
 
 main()

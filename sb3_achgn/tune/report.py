@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import warnings
 from pathlib import Path
@@ -10,12 +9,13 @@ from typing import Any
 
 import matplotlib.pyplot as plt
 import optuna
+import pandas as pd
 import yaml
 from optuna.trial import FrozenTrial, TrialState
 from rich.table import Table
 
 from sb3_achgn.envs.systems import find_system
-from sb3_achgn.tune.search_space import CONSTRAINTS, SearchSpace, params_to_kwargs, world_model_entry
+from sb3_achgn.tune.search_space import SearchSpace, params_to_kwargs, world_model_entry
 from sb3_achgn.tune.zoo import zoo_entry
 
 YAML_DIGITS = 4
@@ -37,7 +37,7 @@ def state_counts(study: optuna.Study) -> dict[str, int]:
 
 
 def best_table(study: optuna.Study, trial: FrozenTrial, space: SearchSpace, value_name: str) -> Table:
-    """The best trial: its value, the world model and each parameter (switched-off thresholds marked unused)."""
+    """The best trial: its value, the world model and each parameter (a switched-off constraint has no threshold)."""
     counts = ", ".join(f"{count} {state}" for state, count in sorted(state_counts(study).items()))
     table = Table(title=f"Best trial ({counts})", title_justify="left")
     table.add_column("parameter")
@@ -47,10 +47,9 @@ def best_table(study: optuna.Study, trial: FrozenTrial, space: SearchSpace, valu
     table.add_row(value_name, f"{trial.value:.6g}")
     kwargs = params_to_kwargs(trial.params, space)
     table.add_row("world_model", world_model_entry(kwargs)[0])
-    unused = {c.threshold for c in CONSTRAINTS.values() if c.threshold in kwargs and not kwargs[c.switch]}
     for key, value in trial.params.items():
         shown = str(value) if isinstance(value, bool) else f"{value:.4g}"
-        table.add_row(key, shown + (" (unused: switched off)" if key in unused else ""))
+        table.add_row(key, shown)
     return table
 
 
@@ -68,18 +67,17 @@ def best_yaml(env_id: str, trial: FrozenTrial, space: SearchSpace, entry: dict[s
 
 
 def write_trials_csv(study: optuna.Study, path: Path) -> Path:
-    """One row per trial: number, state, value, world model, parameters (JSON), fail reason."""
-    with path.open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["number", "state", "value", "world_model", "params", "fail_reason"])
-        for trial in study.get_trials(deepcopy=False):
-            writer.writerow(
-                [
-                    trial.number, trial.state.name, "" if trial.value is None else trial.value,
-                    trial.user_attrs.get("world_model", ""), json.dumps(trial.params),
-                    trial.user_attrs.get("fail_reason", ""),
-                ]
-            )  # fmt: skip
+    """One row per trial: number, state, value, world model, parameters (JSON), the trial it repeats, fail reason."""
+    rows = [
+        {
+            "number": trial.number, "state": trial.state.name, "value": trial.value,
+            "world_model": trial.user_attrs.get("world_model", ""), "params": json.dumps(trial.params),
+            "same_as": trial.user_attrs.get("same_as"), "fail_reason": trial.user_attrs.get("fail_reason", ""),
+        }
+        for trial in study.get_trials(deepcopy=False)
+    ]  # fmt: skip
+    columns = ["number", "state", "value", "world_model", "params", "same_as", "fail_reason"]
+    pd.DataFrame(rows, columns=columns).astype({"same_as": "Int64"}).to_csv(path, index=False)
     return path
 
 

@@ -53,9 +53,10 @@ def parse_constraints(text: str) -> tuple[str, ...]:
 class SearchSpace:
     """The parameters of a study: log-uniform ranges ``[k / span, k * span]`` around each default ``k``.
 
-    Every threshold listed is sampled in every trial, also while its constraint is switched off (it is then
-    unused): the search space stays the same for all trials, so the multivariate TPE models it jointly and the
-    parameter importances cover every threshold.
+    A conditional space: a constraint's threshold is sampled only in trials where its switch is on (with
+    ``switches=False``, in every trial). A threshold sampled for a constraint that is off would change nothing, so
+    trials that differ only in unused thresholds would train the same model; TPE models the conditional space with
+    ``group=True`` (:func:`sb3_achgn.tune.tuner.make_sampler`).
     """
 
     constraints: tuple[str, ...] = tuple(CONSTRAINTS)
@@ -86,7 +87,8 @@ class SearchSpace:
             constraint = CONSTRAINTS[name]
             on = trial.suggest_categorical(constraint.switch, [True, False]) if self.switches else True
             kwargs[constraint.switch] = bool(on)
-            kwargs[constraint.threshold] = self._log_range(trial, constraint.threshold, constraint.paper_value)
+            if on:
+                kwargs[constraint.threshold] = self._log_range(trial, constraint.threshold, constraint.paper_value)
         if self.k_reconstruction:
             kwargs["k_reconstruction"] = self._log_range(trial, "k_reconstruction", K_RECONSTRUCTION)
         if self.nu:
@@ -100,6 +102,7 @@ class SearchSpace:
             "k_reconstruction": self.k_reconstruction,
             "nu": self.nu,
             "span": self.span,
+            "thresholds": "sampled when their constraint is on",
         }
 
 
@@ -144,7 +147,8 @@ def params_to_kwargs(params: dict[str, Any], space: SearchSpace) -> dict[str, An
     for name in space.constraints:
         constraint = CONSTRAINTS[name]
         kwargs[constraint.switch] = bool(params.get(constraint.switch, True))
-        kwargs[constraint.threshold] = params[constraint.threshold]
+        if constraint.threshold in params:
+            kwargs[constraint.threshold] = params[constraint.threshold]
     if "k_reconstruction" in params:
         kwargs["k_reconstruction"] = params["k_reconstruction"]
     if "nu" in params:
