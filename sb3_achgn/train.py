@@ -31,20 +31,12 @@ from rl_zoo3.utils import ALGOS
 
 from sb3_achgn.dyna import ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC
 from sb3_achgn.envs import UnknownEnvironmentError, resolve_env_id
+from sb3_achgn.utils.paths import ZooConfigsNotFoundError, zoo_configs_dir  # noqa: F401 (re-exported)
 
 ALGO = "achgn_dyna"
 """ACHGNDyna's name in rl_zoo3's tables, and so in ``--algo`` and in the log folder."""
 DYNA_ALGOS: dict[str, type] = {ALGO: ACHGNDyna, "achgn_dyna_crossq": ACHGNDynaCrossQ, "achgn_dyna_tqc": ACHGNDynaTQC}
 """Every Dyna agent by its rl_zoo3 name; the base agent's name is what follows ``achgn_dyna_`` (``sac`` alone)."""
-
-CHECKOUT_ZOO_CONFIGS = Path(__file__).resolve().parent.parent / "zoo_configs"
-"""The project's rl_zoo3 hyperparameter files in a source checkout (an editable install): the top-level folder."""
-PACKAGED_ZOO_CONFIGS = Path(__file__).resolve().parent / "zoo_configs"
-"""The same files as a wheel carries them, inside the package (setup.cfg maps ``zoo_configs/`` there)."""
-
-
-class ZooConfigsNotFoundError(FileNotFoundError):
-    """Neither a checkout's ``zoo_configs/`` nor the package's copy exists: the installation is incomplete."""
 
 
 def sample_achgn_dyna_params(
@@ -81,26 +73,6 @@ def register() -> None:
     # unchanged.
     for name in (ALGO, "achgn_dyna_tqc"):
         hyperparams_opt.HYPERPARAMS_CONVERTER[name] = hyperparams_opt.convert_offpolicy_params
-
-
-def zoo_configs_dir() -> Path:
-    """The folder of the project's rl_zoo3 hyperparameter files, one per algorithm (``achgn_dyna.yml``, ``sac.yml``).
-
-    A checkout's top-level ``zoo_configs/`` wins, so that an edit there takes effect without reinstalling; an
-    installed wheel reads its packaged copy. With neither, training with rl_zoo3's defaults instead of the
-    project's would be a silent change of every run: this raises :class:`ZooConfigsNotFoundError`.
-    """
-    # The checkout's folder counts only beside the checkout's setup.cfg: a wheel's parent is site-packages, where
-    # another distribution's top-level zoo_configs/ could lie.
-    if (CHECKOUT_ZOO_CONFIGS.parent / "setup.cfg").is_file() and CHECKOUT_ZOO_CONFIGS.is_dir():
-        return CHECKOUT_ZOO_CONFIGS
-    if PACKAGED_ZOO_CONFIGS.is_dir():
-        return PACKAGED_ZOO_CONFIGS
-    raise ZooConfigsNotFoundError(
-        f"sb3_achgn's rl_zoo3 configs are missing: neither {CHECKOUT_ZOO_CONFIGS} (a source checkout) nor "
-        f"{PACKAGED_ZOO_CONFIGS} (an installed wheel) exists. Reinstall sb3-achgn (pip install .), or pass your own "
-        "file with --conf-file."
-    )
 
 
 def config_file(algo: str) -> Path | None:

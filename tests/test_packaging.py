@@ -13,6 +13,7 @@ import yaml
 
 from sb3_achgn import train
 from sb3_achgn.envs import SYSTEMS
+from sb3_achgn.utils import paths
 
 ROOT = Path(__file__).resolve().parents[1]
 # What a build reads: the metadata, the package and the configs that setup.cfg maps into it.
@@ -25,6 +26,7 @@ import argparse, json, sys
 import sb3_achgn
 from rl_zoo3.exp_manager import ExperimentManager
 from sb3_achgn import train
+from sb3_achgn.utils import paths
 
 train.register()
 report = {"package": sb3_achgn.__file__, "zoo_configs": str(train.zoo_configs_dir()), "runs": {}}
@@ -115,8 +117,8 @@ def test_installed_wheel_trains_with_the_packaged_configs(wheel, tmp_path):
 def test_config_lookup_prefers_the_checkout_then_the_package_then_fails(tmp_path, monkeypatch):
     checkout, packaged = tmp_path / "checkout" / "zoo_configs", tmp_path / "checkout" / "sb3_achgn" / "zoo_configs"
     packaged.mkdir(parents=True)
-    monkeypatch.setattr(train, "CHECKOUT_ZOO_CONFIGS", checkout)
-    monkeypatch.setattr(train, "PACKAGED_ZOO_CONFIGS", packaged)
+    monkeypatch.setattr(paths, "CHECKOUT_ZOO_CONFIGS", checkout)
+    monkeypatch.setattr(paths, "PACKAGED_ZOO_CONFIGS", packaged)
     assert train.zoo_configs_dir() == packaged  # no checkout folder: an installed wheel
     checkout.mkdir()
     assert train.zoo_configs_dir() == packaged  # a zoo_configs/ beside the package but no setup.cfg: site-packages

@@ -413,3 +413,11 @@ def test_an_unreachable_database_is_named_without_its_password():
     pytest.importorskip("psycopg", reason="no PostgreSQL driver: pip install 'psycopg[binary]'")
     with pytest.raises(StorageError, match=r"'postgresql://u:\*\*\*@127.0.0.1:\d+/db': cannot open the database"):
         open_storage(f"postgresql://u:secret@127.0.0.1:{free_port()}/db")
+
+
+def test_a_missing_zoo_config_is_an_error_not_an_empty_base(tmp_path):
+    from sb3_achgn.tune.zoo import ZOO_CONFIG, ZooConfigError, read_entry
+
+    with pytest.raises(ZooConfigError, match="no such zoo config"):
+        read_entry("sb3_achgn/Pendulum-v0", tmp_path / "achgn_dyna.yaml")  # a typo in the suffix
+    assert read_entry("sb3_achgn/Pendulum-v0", ZOO_CONFIG)["world_model"]  # the project's file has the pendulum

@@ -21,8 +21,12 @@ from tqdm.auto import tqdm
 from sb3_achgn.benchmarks.supervised_results import paper_mae, run_status
 from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
 from sb3_achgn.world_models import (
+    PAPER_MODELS,
+    REGULARIZED_MODELS,
+    WORLD_MODELS,
     TrainerConfig,
     TrainingDivergedError,
+    UnknownWorldModelError,
     WorldModelTrainer,
     evaluate,
     make_world_model,
@@ -113,6 +117,16 @@ class SystemData(NamedTuple):
     train: Windows
     val: Windows
     test: Windows
+
+
+def parse_models(text: str) -> list[str]:
+    """``"all"`` (Table 2's six), ``"regularized"`` (achgn and Table 3's variants) or a comma-separated list."""
+    groups = {"all": list(PAPER_MODELS), "regularized": ["achgn", *REGULARIZED_MODELS]}
+    names = groups.get(text.strip().lower()) or [name.strip() for name in text.split(",") if name.strip()]
+    for name in (name for name in names if name not in WORLD_MODELS):
+        valid = ", ".join(WORLD_MODELS)
+        raise UnknownWorldModelError(f"Unknown world model {name!r}. Valid: 'all', 'regularized' or among {valid}.")
+    return list(dict.fromkeys(names))
 
 
 def make_data(system: str, protocol: SupervisedProtocol) -> SystemData:

@@ -37,7 +37,7 @@ from stable_baselines3 import SAC
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
-from sb3_achgn.benchmarks.supervised import parse_models
+from sb3_achgn.benchmarks.protocol import parse_models
 from sb3_achgn.benchmarks.supervised_results import fmt
 from sb3_achgn.data import TrajectoryDataset, Windows
 from sb3_achgn.envs import make, resolve_env_id

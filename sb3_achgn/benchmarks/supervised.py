@@ -40,6 +40,7 @@ from sb3_achgn.benchmarks.protocol import (
     SupervisedProtocol,
     diagnostic_states,
     make_data,
+    parse_models,
     train_and_evaluate,
 )
 from sb3_achgn.benchmarks.supervised_energy import hamiltonian_models, write_energy_report
@@ -50,11 +51,7 @@ from sb3_achgn.utils.cli import preset_cli
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.world_models import (
-    PAPER_MODELS,
-    REGULARIZED_MODELS,
-    WORLD_MODELS,
     TrainerConfig,
-    UnknownWorldModelError,
 )
 
 PROG = "python -m sb3_achgn.benchmarks.supervised"
@@ -94,16 +91,6 @@ def fail(message: str) -> NoReturn:
     """Exit as argparse does on a bad argument: the message on stderr, status 2."""
     print(f"{PROG}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
-
-
-def parse_models(text: str) -> list[str]:
-    """``"all"`` (Table 2's six), ``"regularized"`` (achgn and Table 3's variants) or a comma-separated list."""
-    groups = {"all": list(PAPER_MODELS), "regularized": ["achgn", *REGULARIZED_MODELS]}
-    names = groups.get(text.strip().lower()) or [name.strip() for name in text.split(",") if name.strip()]
-    for name in (name for name in names if name not in WORLD_MODELS):
-        valid = ", ".join(WORLD_MODELS)
-        raise UnknownWorldModelError(f"Unknown world model {name!r}. Valid: 'all', 'regularized' or among {valid}.")
-    return list(dict.fromkeys(names))
 
 
 def read_world_model_kwargs(path: Path) -> dict[tuple[str, str], dict[str, Any]]:

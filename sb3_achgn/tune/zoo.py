@@ -15,9 +15,11 @@ from typing import Any
 import yaml
 
 from sb3_achgn.tune.search_space import CONSTRAINTS
+from sb3_achgn.utils.paths import zoo_configs_dir
 
-ZOO_CONFIG = Path(__file__).resolve().parents[2] / "zoo_configs" / "achgn_dyna.yml"
-"""The project's ACHGNDyna hyperparameters (rl_zoo3's format), where the package runs from a checkout."""
+ZOO_CONFIG = zoo_configs_dir() / "achgn_dyna.yml"
+"""The project's ACHGNDyna hyperparameters (rl_zoo3's format): the checkout's, or the copy an installed wheel
+carries (:func:`sb3_achgn.utils.paths.zoo_configs_dir`, which raises if the installation has neither)."""
 
 _ZOO_ONLY = ("n_timesteps", "policy", "world_model", "world_model_kwargs")
 """Keys of an entry that are not ACHGNDyna keywords tuned around (rl_zoo3's own, and the tuned model)."""
@@ -28,9 +30,12 @@ class ZooConfigError(ValueError):
 
 
 def read_entry(env_id: str, path: Path | None) -> dict[str, Any]:
-    """The entry of ``env_id`` in the rl-zoo YAML file ``path`` (anchors and merge keys resolved); {} if none."""
-    if path is None or not path.is_file():
+    """The entry of ``env_id`` in the rl-zoo YAML file ``path`` (anchors and merge keys resolved); {} if the file
+    has none, or ``path`` is None. A path that is not a file raises: a typo must not silently drop the base."""
+    if path is None:
         return {}
+    if not path.is_file():
+        raise ZooConfigError(f"{path}: no such zoo config (give an rl-zoo YAML file, or --zoo-config none)")
     try:
         entries = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as error:
