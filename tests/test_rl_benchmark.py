@@ -2,16 +2,16 @@
 
 import csv
 import json
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 from rliable.metrics import aggregate_iqm
 
-from sb3_achgn.benchmarks import rl, rl_metrics, rl_report
+from sb3_achgn.benchmarks import rl, rl_metrics
 from sb3_achgn.benchmarks.common import machine_info
 from sb3_achgn.envs.systems import UnknownEnvironmentError
 
@@ -218,7 +218,7 @@ def test_checkpoints_take_each_seeds_last_evaluation_before_them():
     # Budget 400 steps: at 80 no evaluation yet; at 200 the evaluations of step 200; at 400 the last ones.
     assert sorted(row["returns"]) == [200, 400]
     assert row["returns"][200][0] == pytest.approx(30.0) and row["returns"][400][0] == pytest.approx(50.0)
-    assert "| SAC | 30.0 ± " in rl.markdown_checkpoints([row])
+    assert re.search(r"\| SAC +\| 30\.0 ± ", rl.markdown_checkpoints([row]))
 
 
 def test_seeds_are_a_list_and_an_empty_benchmark_is_refused():
@@ -320,11 +320,6 @@ def test_performance_profile_by_hand():
     np.testing.assert_allclose(profile["fraction"], [1.0, 0.75, 0.5, 0.25, 0.0])
     assert np.all(profile["low"] <= profile["fraction"]) and np.all(profile["fraction"] <= profile["high"])
     assert profile["low"][0] == profile["high"][0] == 1.0  # every resample is above 0
-
-
-def test_markdown_table_by_hand():
-    frame = pd.DataFrame({"system": ["pendulum"], "ms/step": ["1.5"]})
-    assert rl_report.markdown_table(frame) == "| system | ms/step |\n|---|---|\n| pendulum | 1.5 |\n"
 
 
 def test_report_of_committed_results_reproduces_their_summary(tmp_path):

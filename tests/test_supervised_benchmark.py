@@ -192,7 +192,7 @@ def test_overall_of_known_rows_and_its_interval():
 def test_the_table_names_its_interval(smoke):
     _, output = smoke
     markdown = (output / "table.md").read_text()
-    table_end = markdown.index("| overall |")
+    table_end = markdown.index("| overall ")
     assert markdown.index(results.MAE_CI) > table_end  # under the MAE table
     assert "normal 95 % confidence interval over the test windows" in results.MAE_CI
     assert "root-sum-square" in results.MAE_CI

@@ -25,19 +25,13 @@ from sb3_achgn.benchmarks.rl_metrics import (
 )
 from sb3_achgn.benchmarks.rl_presets import algo_label
 from sb3_achgn.benchmarks.rl_runs import Run, read_runs, write_csv
+from sb3_achgn.utils.tables import markdown_table
 
 SCORE_DEFINITION = (
     f"Normalized score: 1 - (R* - R)/|R*| per run, R its final return (mean of its last {LAST_EVALUATIONS} "
     "evaluations), R* the system's best final return among the compared algorithms (the regret's reference): "
     "R/R* where R* > 0, and 1 at R* on every system."
 )
-
-
-def markdown_table(frame: pd.DataFrame) -> str:
-    """A GitHub Markdown table of ``frame``'s cells as they are (``DataFrame.to_markdown`` needs ``tabulate``)."""
-    lines = ["| " + " | ".join(str(column) for column in frame.columns) + " |", "|" + "---|" * len(frame.columns)]
-    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in frame.itertuples(index=False)]
-    return "\n".join(lines) + "\n"
 
 
 def _number(value: float | None, digits: int = 1) -> str:

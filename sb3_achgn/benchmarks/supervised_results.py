@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_achgn.envs import SYSTEMS
+from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import PAPER_MODELS, REGULARIZED_MODELS
 
 # Published test MAE, docs/achgn.md (paper Table 2): system -> model -> MAE.
@@ -154,15 +155,9 @@ def fmt(value: float | None, digits: int = 4) -> str:
     return "—" if value is None else f"{value:.{digits}g}"
 
 
-def markdown_table(frame: pd.DataFrame) -> list[str]:
-    """GitHub Markdown lines of a frame of cells, its index the first column (left-aligned, the others right).
-
-    pandas' ``to_markdown`` needs tabulate, which is not a dependency; this is the little of it the reports use.
-    """
-    header = [frame.index.name or "", *map(str, frame.columns)]
-    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * len(frame.columns)]
-    lines += ["| " + " | ".join(map(str, [index, *cells])) + " |" for index, *cells in frame.itertuples()]
-    return lines
+def _index_table(frame: pd.DataFrame) -> list[str]:
+    """Markdown lines of a frame of cells, its index the first column (left-aligned, the others right)."""
+    return markdown_table(frame, index=True, align=("left", *["right"] * len(frame.columns))).splitlines()
 
 
 MARKS = {"nonfinite": " †", "diverged": " ‡"}
@@ -210,7 +205,7 @@ def markdown_report(
     """table.md: the MAE table beside the paper's numbers, then the wall-clock of training."""
     statuses = {row["status"] for row in rows}
     marks = [f"{mark.strip()}: {STATUSES[status]}." for status, mark in MARKS.items() if status in statuses]
-    lines = [head, "", *markdown_table(mae_frame(rows, summary, systems, models)), ""]
+    lines = [head, "", *_index_table(mae_frame(rows, summary, systems, models)), ""]
     lines += [
         " ".join(
             [
@@ -225,7 +220,7 @@ def markdown_report(
         "",
         "### Wall-clock of training (validation included)",
         "",
-        *markdown_table(wall_clock_frame(rows, models)),
+        *_index_table(wall_clock_frame(rows, models)),
         "",
         "Runs by status (results.csv's `status`): "
         + "; ".join(f"{key}: {text}" for key, text in STATUSES.items())
