@@ -1,6 +1,7 @@
 """The speed benchmark's Dyna section on a tiny budget: a buffer filled without simulating, the CLI's report."""
 
 import json
+import re
 import statistics
 
 import gymnasium as gym
@@ -120,13 +121,22 @@ def test_refit_cost_has_both_sizes_filled_with_valid_windows(smoke):
             assert ratio == pytest.approx(rows[1][key] / rows[0][key])
 
 
+def table_rows(markdown: str) -> list[list[str]]:
+    """The cells of every Markdown table row (headers too, not the separators), without tabulate's padding."""
+    lines = [line for line in markdown.splitlines() if line.startswith("|") and not re.fullmatch(r"[|:\- ]+", line)]
+    return [[cell.strip() for cell in line.strip().strip("|").split("|")] for line in lines]
+
+
 def test_report_has_the_rows_in_markdown_and_json(smoke):
     report, output = smoke
     markdown = (output / "speed.md").read_text()
     assert json.loads((output / "speed.json").read_text())["dyna"] == json.loads(json.dumps(report["dyna"]))
-    assert "| SAC | - |" in markdown
+    rows = table_rows(markdown)
+    step = report["dyna"]["step_cost"]
+    assert ["SAC", "-", f"{step['sac_ms_per_step']:.2f}", "1.00x"] in rows
     for name in ("achgn", "dnn_residual"):
-        assert f"| ACHGNDyna | {name} | {report['dyna']['step_cost']['dyna_ms_per_step'][name]:.2f} |" in markdown
+        ms, ratio = step["dyna_ms_per_step"][name], step["ratio_vs_sac"][name]
+        assert ["ACHGNDyna", name, f"{ms:.2f}", f"{ratio:.2f}x"] in rows
         for size in SIZES:
-            assert f"| {name} | {size:,} |" in markdown
-        assert f"| {name} | ratio 10,000 / 1,000 |" in markdown
+            assert [name, f"{size:,}"] in [row[:2] for row in rows]
+        assert [name, "ratio 10,000 / 1,000", "", ""] in [row[:4] for row in rows]

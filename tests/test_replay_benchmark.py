@@ -1,6 +1,7 @@
 """The replay benchmark on a tiny budget: real env episodes, a fixed seeded dataset, both decodings, its report."""
 
 import csv
+import re
 import shutil
 import statistics
 
@@ -10,6 +11,7 @@ import pytest
 import torch as th
 
 from sb3_achgn.benchmarks import replay
+from sb3_achgn.benchmarks.supervised_results import fmt
 from sb3_achgn.data import TrajectoryDataset
 from sb3_achgn.envs import get_physics_spec, make
 from sb3_achgn.world_models import load_world_model
@@ -23,6 +25,12 @@ TINY += ["--no-progress"]
 def read_csv(path):
     with path.open(newline="") as file:
         return list(csv.DictReader(file))
+
+
+def table_rows(markdown):
+    """The cells of every Markdown table row (headers too, not the separators), without tabulate's padding."""
+    lines = [line for line in markdown.splitlines() if line.startswith("|") and not re.fullmatch(r"[|:\- ]+", line)]
+    return [[cell.strip() for cell in line.strip().strip("|").split("|")] for line in lines]
 
 
 def dataset_file(output):
@@ -45,8 +53,12 @@ def test_report_files_and_rows(smoke):
     assert [(row["env"], row["model"], row["decoding"]) for row in rows] == expected
     table = (output / "table.md").read_text()
     assert report["command"] in table and "Machine:" in table
-    for _, model, decoding in expected:
-        assert f"| Pendulum-v1 | {model} | {decoding}" in table
+    cells = table_rows(table)
+    for row in rows:  # the error table's row of each run, its 32-step MAE ± CI as the CSV has it
+        decoding = row["decoding"] + (" (default)" if row["decoding"] == row["trained_decoding"] else "")
+        mae = f"{fmt(float(row['mae']))} ± {fmt(float(row['ci95']), 2)}"
+        assert [row["env"], row["model"], decoding, mae] in [[*cell[:3], cell[-1]] for cell in cells]
+    assert replay.CI95 in table and "1.96 standard errors" in replay.CI95
     for row in rows:
         assert int(row["n_windows"]) == 6 and int(row["steps"]) == 20  # one 200-step test episode, 32-step windows
         assert all(np.isfinite(float(row[key])) for key in ("reconstruction_mae", "one_step_mae", "mae"))

@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -40,6 +41,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_achgn.dyna import ACHGNDyna
 from sb3_achgn.dyna.windows import valid_window_starts
 from sb3_achgn.envs.registration import resolve_env_id
+from sb3_achgn.utils.tables import markdown_table
 
 SAC_KEYWORDS = frozenset(inspect.signature(SAC.__init__).parameters) - {"self", "policy", "env", "_init_setup_model"}
 """The keywords of ``dyna_kwargs`` that SAC is given too, so that both agents differ only by the world model."""
@@ -164,15 +166,13 @@ def step_cost_markdown(result: dict[str, Any]) -> str:
         f"{s['real_ratio']}. Medians of {s['repeats']} alternating rounds of {s['steps_per_round']} steps after "
         f"{s['warmup_steps']} warm-up steps; {s['torch_threads']} torch threads, {s['device']}.",
         "",
-        "| agent | world model | ms per env step | ratio vs SAC |",
-        "|---|---|---:|---:|",
-        f"| SAC | - | {result['sac_ms_per_step']:.2f} | 1.00x |",
     ]
+    cells = [["SAC", "-", f"{result['sac_ms_per_step']:.2f}", "1.00x"]]
     for name in s["world_models"]:
-        lines.append(
-            f"| ACHGNDyna | {name} | {result['dyna_ms_per_step'][name]:.2f} | {result['ratio_vs_sac'][name]:.2f}x |"
-        )
-    return "\n".join(lines) + "\n"
+        ms, ratio = result["dyna_ms_per_step"][name], result["ratio_vs_sac"][name]
+        cells.append(["ACHGNDyna", name, f"{ms:.2f}", f"{ratio:.2f}x"])
+    frame = pd.DataFrame(cells, columns=["agent", "world model", "ms per env step", "ratio vs SAC"])
+    return "\n".join([*lines, markdown_table(frame, align=("left", "left", "right", "right"))])
 
 
 # -- refit cost ------------------------------------------------------------------------------------------------------
@@ -348,23 +348,22 @@ def refit_cost_markdown(results: Sequence[dict[str, Any]]) -> str:
         f"of {s['repeats']} alternating rounds after one untimed refit; {s['torch_threads']} torch threads, "
         f"{s['device']}.",
         "",
-        "| world model | replay transitions | valid windows | training windows | refit (s) | of which training (s) "
-        "| window cutting alone (s) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
     ]
+    cells = []
     for result in results:
-        name = result["settings"]["world_model"]
+        name, ratio = result["settings"]["world_model"], result["ratio"]
         for row in result["rows"]:
-            lines.append(
-                f"| {name} | {row['transitions']:,} | {row['valid_starts']:,} | {row['train_windows']:,} | "
-                f"{row['refit_s']:.3f} | {row['training_s']:.3f} | {row['windows_s']:.4f} |"
-            )
-        ratio = result["ratio"]
-        lines.append(
-            f"| {name} | ratio {largest:,} / {smallest:,} | | | {ratio['refit_s']:.2f}x | {ratio['training_s']:.2f}x "
-            f"| {ratio['windows_s']:.1f}x |"
-        )
-    return "\n".join(lines) + "\n"
+            counts = [f"{row[key]:,}" for key in ("transitions", "valid_starts", "train_windows")]
+            times = [f"{row['refit_s']:.3f}", f"{row['training_s']:.3f}", f"{row['windows_s']:.4f}"]
+            cells.append([name, *counts, *times])
+        times = [f"{ratio['refit_s']:.2f}x", f"{ratio['training_s']:.2f}x", f"{ratio['windows_s']:.1f}x"]
+        cells.append([name, f"ratio {largest:,} / {smallest:,}", "", "", *times])
+    columns = [
+        "world model", "replay transitions", "valid windows", "training windows", "refit (s)",
+        "of which training (s)", "window cutting alone (s)",
+    ]  # fmt: skip
+    frame = pd.DataFrame(cells, columns=columns)
+    return "\n".join([*lines, markdown_table(frame, align=("left", *["right"] * 6))])
 
 
 def dyna_markdown(result: dict[str, Any]) -> str:

@@ -45,6 +45,7 @@ from sb3_achgn.envs.systems import find_system
 from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
+from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import (
     TrainerConfig,
     TrainingDivergedError,
@@ -254,28 +255,30 @@ def write_csv(path: Path, lines: list[dict[str, Any]]) -> Path:
     return path
 
 
+CI95 = "±: the half-width of a normal 95 % confidence interval over the test windows (1.96 standard errors)."
+"""What the ± of the error table is (:func:`sb3_achgn.world_models.evaluation.mean_ci95`), printed under it."""
+
+
 def markdown_report(head: str, datasets: dict[str, dict[str, Any]], rows: list[dict[str, Any]]) -> str:
-    lines = [head, "", "| env | dataset | episodes (train / test) | steps per episode | SAC return, first / last |"]
-    lines.append("|---|---|---:|---:|---:|")
+    """``head``, then a table of the datasets (a row per env) and one of the errors (a row per env, model and
+    decoding), with what its ± is."""
+    data = []
     for env, info in datasets.items():
-        returns = info["episode_returns"]
         source = f"`{info['path']}`" + (" (reused)" if info["reused"] else "")
-        lines.append(
-            f"| {env} | {source} | {info['n_train']} / {info['n_test']} | {info['length']} | "
-            f"{returns[0]:.1f} / {returns[-1]:.1f} |"
-        )
-    lines += [
-        "",
-        "| env | model | decoding | reconstruction MAE | 1-step MAE | 32-step MAE |",
-        "|---|---|---|---:|---:|---:|",
-    ]
+        returns = f"{info['episode_returns'][0]:.1f} / {info['episode_returns'][-1]:.1f}"
+        data.append([env, source, f"{info['n_train']} / {info['n_test']}", f"{info['length']}", returns])
+    columns = ["env", "dataset", "episodes (train / test)", "steps per episode", "SAC return, first / last"]
+    data_table = markdown_table(pd.DataFrame(data, columns=columns), align=("left", "left", *["right"] * 3))
+    errors = []
     for row in rows:
+        default = " (default)" if row["decoding"] == row["trained_decoding"] else ""
         cells = [
             f"{fmt(row[key + 'mae'])} ± {fmt(row[key + 'ci95'], 2)}" for key in ("reconstruction_", "one_step_", "")
         ]
-        default = " (default)" if row["decoding"] == row["trained_decoding"] else ""
-        lines.append(f"| {row['env']} | {row['model']} | {row['decoding']}{default} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        errors.append([row["env"], row["model"], row["decoding"] + default, *cells])
+    columns = ["env", "model", "decoding", "reconstruction MAE", "1-step MAE", "32-step MAE"]
+    errors_table = markdown_table(pd.DataFrame(errors, columns=columns), align=("left",) * 3 + ("right",) * 3)
+    return "\n".join([head, "", data_table, errors_table, CI95]) + "\n"
 
 
 def build_parser() -> argparse.ArgumentParser:

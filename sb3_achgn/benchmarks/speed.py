@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import torch as th
 from rich.console import Console
 from tqdm.auto import tqdm
@@ -48,6 +49,7 @@ from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loo
 from sb3_achgn.envs.registration import parse_systems
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
+from sb3_achgn.utils.tables import markdown_table
 
 SECTIONS = ("world_model", "ensemble", "dyna", "data")
 """The report's sections, in order; ``--only`` picks one."""
@@ -92,6 +94,19 @@ def bench_data(
 
 
 def data_markdown(rows: list[dict[str, Any]], settings: dict[str, Any]) -> str:
+    """The data-generation table: a row per system, steps/s of both generators and their ratio."""
+    frame = pd.DataFrame(
+        [
+            {
+                "system": row["system"],
+                "mujoco.rollout (steps/s)": f"{row['batched_steps_per_s']:,.0f}",
+                "env.step loop (steps/s)": f"{row['loop_steps_per_s']:,.0f}",
+                "ratio": f"{row['ratio']:.1f}x",
+            }
+            for row in rows
+        ],
+        columns=["system", "mujoco.rollout (steps/s)", "env.step loop (steps/s)", "ratio"],
+    )
     lines = [
         "### Batched data generation against a loop over env.step",
         "",
@@ -99,15 +114,9 @@ def data_markdown(rows: list[dict[str, Any]], settings: dict[str, Any]) -> str:
         f"{settings['length']} steps, medians of {settings['repeats']} alternating repeats, "
         f"rollout threads: {settings['threads'] or 'all cores'}.",
         "",
-        "| system | mujoco.rollout (steps/s) | env.step loop (steps/s) | ratio |",
-        "|---|---:|---:|---:|",
+        markdown_table(frame, align=("left", "right", "right", "right")),
     ]
-    for row in rows:
-        lines.append(
-            f"| {row['system']} | {row['batched_steps_per_s']:,.0f} | {row['loop_steps_per_s']:,.0f} | "
-            f"{row['ratio']:.1f}x |"
-        )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

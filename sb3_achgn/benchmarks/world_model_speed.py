@@ -9,14 +9,21 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import pandas as pd
 import torch as th
 
 from sb3_achgn.data import generate_trajectories
+from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import WorldModelEnsemble, WorldModelTrainer, make_world_model, predict
 from sb3_achgn.world_models.evaluation import mean_ci95, score, step_errors
 
 TrainStep = Callable[[], th.Tensor]
 WHOLE = "whole_range"  # the accuracy comparison's initial states (sb3_achgn.data.sample_initial_states)
+CI95 = (
+    "±: the half-width of a normal 95 % confidence interval over the test windows (1.96 standard errors of the "
+    "per-window MAE; for the difference, of the paired per-window differences)."
+)
+"""What the ± of the accuracy table is (:func:`sb3_achgn.world_models.evaluation.mean_ci95`), printed under it."""
 
 
 def _setup(mode: str, system: str, width: int, batch: int, steps: int, seed: int) -> tuple[Any, th.Tensor, th.Tensor]:
@@ -114,14 +121,14 @@ def world_model_markdown(result: dict[str, Any]) -> str:
         f"unroll, forward + backward + Adam step; medians of {settings['repeats']} alternating rounds of "
         f"{settings['iterations']} steps, {settings['torch_threads']} torch threads.",
         "",
-        "| Hamiltonian gradient | transitions/s | ratio vs autograd | max rel. gradient difference |",
-        "|---|---:|---:|---:|",
     ]
     differences = result["max_relative_gradient_difference"]
+    cells = []
     for label, rate in result["transitions_per_s"].items():
         difference = f"{differences[label]:.1e}" if label in differences else "reference"
-        lines.append(f"| {label} | {rate:,.0f} | {result['ratio_vs_autograd'][label]:.2f}x | {difference} |")
-    return "\n".join(lines) + "\n"
+        cells.append([label, f"{rate:,.0f}", f"{result['ratio_vs_autograd'][label]:.2f}x", difference])
+    columns = ["Hamiltonian gradient", "transitions/s", "ratio vs autograd", "max rel. gradient difference"]
+    return "\n".join([*lines, markdown_table(pd.DataFrame(cells, columns=columns), align=("left", *["right"] * 3))])
 
 
 def _timed_steps(trainer: WorldModelTrainer, observations: th.Tensor, actions: th.Tensor, iterations: int) -> float:
@@ -213,20 +220,19 @@ def ensemble_markdown(result: dict[str, Any]) -> str:
         f"torch threads. Goal: the ensemble within {settings['goal_ratio']:.0f}x of one member's time per step. "
         f"The last column is one member on all {size * batch} windows, the ensemble's arithmetic in dense matrices.",
         "",
-        f"| member | one member (ms/step) | ensemble of {size} | ratio | goal met | {size} separate members | ratio | "
-        f"one member, {size * batch} windows | ratio |",
-        "|---|---:|---:|---:|---|---:|---:|---:|---:|",
     ]
+    cells = []
     for row in result["rows"]:
         ms = {label: 1e3 * value for label, value in row["seconds_per_step"].items()}
         ratio = row["ratio_vs_one_member"]
         met = "yes" if ratio["ensemble"] <= settings["goal_ratio"] else "no"
-        lines.append(
-            f"| {row['member']} | {ms['one_member']:.1f} | {ms['ensemble']:.1f} | {ratio['ensemble']:.2f}x | {met} | "
-            f"{ms['separate_members']:.1f} | {ratio['separate_members']:.2f}x | {ms['one_member_all_windows']:.1f} | "
-            f"{ratio['one_member_all_windows']:.2f}x |"
-        )
-    return "\n".join(lines) + "\n"
+        cells.append([row["member"], f"{ms['one_member']:.1f}", f"{ms['ensemble']:.1f}", f"{ratio['ensemble']:.2f}x"])
+        cells[-1] += [met, f"{ms['separate_members']:.1f}", f"{ratio['separate_members']:.2f}x"]
+        cells[-1] += [f"{ms['one_member_all_windows']:.1f}", f"{ratio['one_member_all_windows']:.2f}x"]
+    columns = ["member", "one member (ms/step)", f"ensemble of {size}", "ratio", "goal met"]
+    columns += [f"{size} separate members", "ratio", f"one member, {size * batch} windows", "ratio"]
+    align = ("left", "right", "right", "right", "left", "right", "right", "right", "right")
+    return "\n".join([*lines, markdown_table(pd.DataFrame(cells, columns=columns), align=align)])
 
 
 def bench_ensemble_accuracy(
@@ -325,19 +331,21 @@ def ensemble_accuracy_markdown(result: dict[str, Any]) -> str:
         f"with the mean of the {elites} members with the lowest validation MAE. Test MAE: open loop over 32-step "
         "windows, raw units, with 95% CIs over windows; the difference is paired over the same windows.",
         "",
-        f"| member | single model | elites' mean | difference (ensemble - single) | goal met | {size} members, each "
-        "(min..max) | fit time single / ensemble (s) |",
-        "|---|---:|---:|---:|---|---:|---:|",
     ]
+    cells = []
     for row in result["rows"]:
-        mae, ci, seconds = row["test_mae"], row["test_ci95"], row["wall_clock_s"]
+        mae, ci, seconds, members = row["test_mae"], row["test_ci95"], row["wall_clock_s"], row["member_test_mae"]
+        intervals = [f"{mae[label]:.4f} ± {ci[label]:.4f}" for label in ("single", "ensemble")]
+        difference = f"{row['difference']:+.4f} ± {row['difference_ci95']:.4f}"
         met = "yes" if mae["ensemble"] <= mae["single"] else "no"
-        lines.append(
-            f"| {row['member']} | {mae['single']:.4f} ± {ci['single']:.4f} | {mae['ensemble']:.4f} ± "
-            f"{ci['ensemble']:.4f} | {row['difference']:+.4f} ± {row['difference_ci95']:.4f} | {met} | "
-            f"{min(row['member_test_mae']):.4f}..{max(row['member_test_mae']):.4f} | {seconds['single']:.1f} / "
-            f"{seconds['ensemble']:.1f} |"
-        )
+        spread, fit = f"{min(members):.4f}..{max(members):.4f}", f"{seconds['single']:.1f} / {seconds['ensemble']:.1f}"
+        cells.append([row["member"], *intervals, difference, met, spread, fit])
+    columns = [
+        "member", "single model", "elites' mean", "difference (ensemble - single)", "goal met",
+        f"{size} members, each (min..max)", "fit time single / ensemble (s)",
+    ]  # fmt: skip
+    align = ("left", "right", "right", "right", "left", "right", "right")
+    lines += [markdown_table(pd.DataFrame(cells, columns=columns), align=align), CI95]
     verdicts = []
     for row in result["rows"]:
         mae, difference, ci = row["test_mae"], row["difference"], row["difference_ci95"]
