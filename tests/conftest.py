@@ -1,10 +1,19 @@
 """Shared fixtures. Tests render headless through Mesa's EGL (set by sb3_achgn.envs when there is no display)."""
 
+import os
+
 import pytest
 import torch as th
 
 from sb3_achgn.data import Windows, generate_trajectories
 from sb3_achgn.envs import SYSTEMS
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist (``make test`` runs ``-n 2``), one torch thread per worker: the workers already fill the
+    cores, and two workers each spinning two OpenMP threads on two cores made some Dyna tests ten times slower."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        th.set_num_threads(1)
 
 
 @pytest.fixture(params=list(SYSTEMS))
