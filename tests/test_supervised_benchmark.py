@@ -294,3 +294,11 @@ def test_resume_accepts_settings_written_before_the_trainer_fields_were_flags():
     assert supervised.same_settings(older, settings)  # the runs had the trainer's defaults
     assert not supervised.same_settings(older, {**settings, "max_grad_norm": 1.0})
     assert not supervised.same_settings({**older, "gradient_steps": 41}, settings)
+
+
+def test_an_unknown_initial_state_distribution_is_refused_with_the_choices(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        supervised.main(["--preset", "smoke", "--initial-states", "upright"])
+    assert exit_info.value.code != 0
+    message = " ".join(capsys.readouterr().err.split())
+    assert "upright" in message and "paper" in message and "whole_range" in message

@@ -421,3 +421,10 @@ def test_a_missing_zoo_config_is_an_error_not_an_empty_base(tmp_path):
     with pytest.raises(ZooConfigError, match="no such zoo config"):
         read_entry("sb3_achgn/Pendulum-v0", tmp_path / "achgn_dyna.yaml")  # a typo in the suffix
     assert read_entry("sb3_achgn/Pendulum-v0", ZOO_CONFIG)["world_model"]  # the project's file has the pendulum
+
+
+def test_an_unknown_initial_state_distribution_is_refused_with_the_choices(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--preset", "smoke", "--initial-states", "upright"])
+    assert exit_info.value.code == 2
+    assert "'upright' is not one of paper, whole_range" in capsys.readouterr().err

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch as th
@@ -56,9 +56,9 @@ class SupervisedProtocol:
     """Held-out test trajectories per system (generated with seed + 1000)."""
     test_length: int = 1000
     """Steps per test trajectory; they are cut into non-overlapping 32-step windows."""
-    initial_states: str = "paper"
-    """Where trajectories start: 'paper' (each env's reset, hanging at rest) or 'whole_range' (angles uniform on the
-    circle, velocities over each system's typical range: data that swing, as an agent's do)."""
+    initial_states: Literal["paper", "whole_range"] = "paper"
+    """Where trajectories start: 'paper' (each env's reset, hanging at rest) or 'whole_range' (angles uniform on
+    the circle, velocities over each system's typical range: data that swing, as an agent's do)."""
     test_windows: int = 2000
     """32-step test windows per system, a random subset of those cut from the test trajectories."""
     val_fraction: float = 0.1

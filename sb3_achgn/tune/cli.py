@@ -31,7 +31,18 @@ _FIELD = "preset_field:"
 
 
 def _converter(hint: Any) -> Callable[[str], Any]:
-    """The argparse ``type`` of a field annotated ``hint`` (``int``, ``float | None``, ``bool``, ``str``)."""
+    """The argparse ``type`` of a field annotated ``hint`` (``int``, ``float | None``, ``bool``, ``str``, a
+    ``Literal`` of strings)."""
+    if typing.get_origin(hint) is typing.Literal:
+        choices = typing.get_args(hint)
+
+        def choose(text: str) -> str:
+            if text not in choices:
+                raise argparse.ArgumentTypeError(f"{text!r} is not one of {', '.join(map(str, choices))}")
+            return text
+
+        choose.__name__ = "|".join(map(str, choices))
+        return choose
     allowed = typing.get_args(hint) or (hint,)
     base = next(kind for kind in allowed if kind is not type(None))
 
