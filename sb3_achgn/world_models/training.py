@@ -55,7 +55,8 @@ class TrainerConfig:
     fit_normalization: bool = True
     """Set the model's normalization statistics from the training windows (in ``fit``; in the first ``refit``)."""
     seed: int = 0
-    """Seeds batch sampling and the encoder noise."""
+    """Seeds batch sampling and the encoder noise (the supervised protocol seeds its data, split and model
+    initialisation with it too)."""
     device: str = "cpu"
     """Torch device for the model and batches."""
     progress_bar: bool | None = None
