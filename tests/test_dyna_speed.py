@@ -12,6 +12,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from sb3_achgn.benchmarks import speed
 from sb3_achgn.benchmarks.dyna_speed import bench_step_cost, fill_replay_buffer, random_episodes
 from sb3_achgn.dyna.windows import sample_buffer_windows, valid_window_starts
+from sb3_achgn.utils.cli import format_assignments
 
 SIZES = (1_000, 10_000)
 WINDOW = 4  # ACHGNDyna's default model_window
@@ -23,7 +24,7 @@ DYNA_KWARGS = {
 TINY = [
     "--only", "dyna", "--repeats", "2", "--dyna-world-models", "achgn,dnn_residual", "--dyna-ensemble-size", "2",
     "--dyna-gradient-steps", "2", "--dyna-branches-per-step", "2", "--dyna-steps", "20",
-    "--dyna-learning-starts", "40", "--dyna-kwargs", json.dumps(DYNA_KWARGS),
+    "--dyna-learning-starts", "40", "--dyna-kwargs", *format_assignments(DYNA_KWARGS),
     "--dyna-refit-sizes", ",".join(map(str, SIZES)), "--dyna-refit-steps", "5",
 ]  # fmt: skip
 

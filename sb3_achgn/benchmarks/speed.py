@@ -24,7 +24,6 @@ refit (a fixed number of gradient steps) with the replay buffer filled to 1e4 an
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -47,6 +46,7 @@ from sb3_achgn.benchmarks.world_model_speed import (
 )
 from sb3_achgn.data.generate import generate_trajectories, generate_with_env_loop
 from sb3_achgn.envs.registration import parse_systems
+from sb3_achgn.utils.cli import parse_assignments
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
@@ -161,8 +161,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dyna-steps", type=int, default=500, help="dyna section: environment steps per round")
     parser.add_argument("--dyna-learning-starts", type=int, default=500, help="dyna section: learning starts, both")
     parser.add_argument(
-        "--dyna-kwargs", type=json.loads, default=None, help="dyna section: JSON dict of further ACHGNDyna keywords"
-    )
+        "--dyna-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
+        help="dyna section: further ACHGNDyna keywords, e.g. --dyna-kwargs real_ratio=0.25 rollout_horizon=2",
+    )  # fmt: skip
     parser.add_argument(
         "--dyna-refit-sizes", default="10000,1000000", help="dyna refit cost: replay-buffer sizes, comma-separated"
     )
@@ -171,6 +172,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--torch-threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--output", type=Path, default=None, help="folder for speed.json and speed.md")
     args = parser.parse_args(argv)
+    dyna_kwargs = parse_assignments(args.dyna_kwargs, "--dyna-kwargs item")
     if args.torch_threads:
         th.set_num_threads(args.torch_threads)
     machine = machine_info()
@@ -200,12 +202,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         # The step cost's early stopping (model_patience, model_gradient_steps as its cap) is not the refit cost's,
         # which runs --dyna-refit-steps steps without it.
         early_stopping = ("model_patience", "model_gradient_steps")
-        refit_kwargs = {key: value for key, value in (args.dyna_kwargs or {}).items() if key not in early_stopping}
+        refit_kwargs = {key: value for key, value in dyna_kwargs.items() if key not in early_stopping}
         report["dyna"] = {
             "step_cost": bench_step_cost(
                 args.dyna_system, world_models, args.dyna_ensemble_size, args.dyna_gradient_steps,
                 args.dyna_branches_per_step, args.dyna_steps, args.repeats, args.dyna_learning_starts,
-                args.dyna_kwargs, device=args.dyna_device,
+                dyna_kwargs, device=args.dyna_device,
             ),
             "refit_cost": [
                 bench_refit_cost(
