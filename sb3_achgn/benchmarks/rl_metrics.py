@@ -138,8 +138,8 @@ def summarize(
         ms = float(np.mean([r.ms_per_step for r in group]))
         regret_mean, regret_ci = mean_ci(regrets)
         final_mean, final_ci = mean_ci([final_return(r.eval_returns, last) for r in group])
-        # IQM (Agarwal et al. 2021): the 25 %-trimmed mean of the last evaluations of every seed, pooled
-        iqm = float(stats.trim_mean(np.concatenate([r.eval_returns[-last:] for r in group]), 0.25))
+        # IQM (Agarwal et al. 2021): rliable's, of the last evaluations of every seed, pooled
+        iqm = float(rly_metrics.aggregate_iqm(np.concatenate([r.eval_returns[-last:] for r in group])))
         rows.append({
             "system": system, "algo": algo, "seeds": len(group), "best_return": float(best),
             "regret": regret_mean, "regret_ci95": regret_ci, "regret_kind": regret,

@@ -206,7 +206,8 @@ def report(output: Path, thresholds: dict[str, float], command: str, regret: str
     write_summary_csv(rows, output / "summary.csv")
     plot_learning_curves(runs, thresholds, output / "learning_curves.png")
     if matrices:
-        profile = profile_frame(profile_taus(matrices), performance_profiles(matrices, profile_taus(matrices)))
+        taus = profile_taus(matrices)
+        profile = profile_frame(taus, performance_profiles(matrices, taus))
         write_csv(profile, output / "performance_profile.csv")
         plot_performance_profile(profile, systems, output / "performance_profile.png")
     return {"rows": rows, "aggregate": aggregate, "markdown": markdown}
