@@ -11,7 +11,8 @@ from sb3_achgn.envs import SYSTEMS
 
 def pytest_configure(config: pytest.Config) -> None:
     """Under pytest-xdist (``make test`` runs ``-n 2``), one torch thread per worker: the workers already fill the
-    cores, and two workers each spinning two OpenMP threads on two cores made some Dyna tests ten times slower."""
+    cores. Two suites side by side with torch's default threads on 2 cores took the quickstart test from 37 s to
+    400 s (OpenMP threads spinning against each other)."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
         th.set_num_threads(1)
 
