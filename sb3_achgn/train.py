@@ -2,16 +2,18 @@
 
     python -m sb3_achgn.train --algo achgn_dyna --env pendulum --seed 0
     python -m sb3_achgn.train --algo achgn_dyna_crossq --env Pendulum-v1
+    python -m sb3_achgn.train --algo achgn_dreamer --env pendulum
     python -m sb3_achgn.train --algo sac --env cart2pole -n 50000 --eval-freq 5000
 
-Before handing over to rl_zoo3's own ``train()``, this module adds ``achgn_dyna`` (SAC), ``achgn_dyna_crossq`` and
-``achgn_dyna_tqc`` to rl_zoo3's algorithm table (with hyperparameter samplers for ``-optimize`` where rl_zoo3 has
-one for the base agent: SAC and TQC, not CrossQ), translates a short ``--env`` name (``pendulum``) to its
-Gymnasium id (``sb3_achgn/Pendulum-v0``, the key rl_zoo3 looks hyperparameters up by), and, unless ``-conf`` is
-given, reads the hyperparameters from ``zoo_configs/<algo>.yml`` where that file exists (the checkout's top-level
-folder, else the copy an installed wheel carries: :func:`zoo_configs_dir`). Every other flag is
-rl_zoo3's, unchanged, and models land where rl_zoo3 puts them: ``logs/<algo>/<env>_<run>/<env>.zip``, with
-``/`` in the env id written as ``-``. ``python -m sb3_achgn.enjoy`` does the same for rl_zoo3's enjoy script.
+Before handing over to rl_zoo3's own ``train()``, this module adds ``achgn_dyna`` (SAC), ``achgn_dyna_crossq``,
+``achgn_dyna_tqc`` and ``achgn_dreamer`` to rl_zoo3's algorithm table (with hyperparameter samplers for
+``-optimize`` where rl_zoo3 has one for the base agent: SAC and TQC; not CrossQ, not the Dreamer), translates a
+short ``--env`` name (``pendulum``) to its Gymnasium id (``sb3_achgn/Pendulum-v0``, the key rl_zoo3 looks
+hyperparameters up by), and, unless ``-conf`` is given, reads the hyperparameters from ``zoo_configs/<algo>.yml``
+where that file exists (the checkout's top-level folder, else the copy an installed wheel carries:
+:func:`zoo_configs_dir`). Every other flag is rl_zoo3's, unchanged, and models land where rl_zoo3 puts them:
+``logs/<algo>/<env>_<run>/<env>.zip``, with ``/`` in the env id written as ``-``. ``python -m sb3_achgn.enjoy`` does
+the same for rl_zoo3's enjoy script.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from rl_zoo3 import hyperparams_opt
 from rl_zoo3.train import train as zoo_train
 from rl_zoo3.utils import ALGOS
 
+from sb3_achgn.dreamer import ACHGNDreamer
 from sb3_achgn.dyna import ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC
 from sb3_achgn.envs import UnknownEnvironmentError, resolve_env_id
 from sb3_achgn.utils.paths import ZooConfigsNotFoundError, zoo_configs_dir  # noqa: F401 (re-exported)
@@ -37,6 +40,8 @@ ALGO = "achgn_dyna"
 """ACHGNDyna's name in rl_zoo3's tables, and so in ``--algo`` and in the log folder."""
 DYNA_ALGOS: dict[str, type] = {ALGO: ACHGNDyna, "achgn_dyna_crossq": ACHGNDynaCrossQ, "achgn_dyna_tqc": ACHGNDynaTQC}
 """Every Dyna agent by its rl_zoo3 name; the base agent's name is what follows ``achgn_dyna_`` (``sac`` alone)."""
+MODEL_BASED_ALGOS: dict[str, type] = {**DYNA_ALGOS, "achgn_dreamer": ACHGNDreamer}
+"""Every model-based agent of the project by its rl_zoo3 name."""
 
 
 def sample_achgn_dyna_params(
@@ -61,12 +66,12 @@ def _with_dyna_params(trial: optuna.Trial, params: dict[str, Any]) -> dict[str, 
 
 
 def register() -> None:
-    """Make the Dyna agents rl_zoo3 algorithms: train, enjoy, ``-optimize`` and loading a study's trial.
+    """Make the Dyna agents and the Dreamer rl_zoo3 algorithms: train, enjoy, ``-optimize`` and loading a study's trial.
 
     rl_zoo3 reads these module-level dicts when its scripts run, so this must happen before them; calling it
     again changes nothing. Importing :mod:`sb3_achgn` (done here) registers the seven systems with Gymnasium.
     """
-    ALGOS.update(DYNA_ALGOS)
+    ALGOS.update(MODEL_BASED_ALGOS)
     hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO] = sample_achgn_dyna_params
     hyperparams_opt.HYPERPARAMS_SAMPLER["achgn_dyna_tqc"] = sample_achgn_dyna_tqc_params
     # rl_zoo3's off-policy converter rebuilds SAC's (and TQC's) values from a study's raw ones; the Dyna keys pass

@@ -91,7 +91,7 @@ def test_an_archive_of_another_dyna_agent_is_refused_clearly(tmp_path):
     with pytest.raises(WorldModelMismatchError, match=r"saved by ACHGNDyna, not ACHGNDynaCrossQ.*ACHGNDyna\.load"):
         ACHGNDynaCrossQ.load(tmp_path / "sac_dyna")
     CrossQ("MlpPolicy", "Pendulum-v1").save(tmp_path / "crossq")
-    with pytest.raises(WorldModelMismatchError, match="not an archive of a Dyna agent"):
+    with pytest.raises(WorldModelMismatchError, match="not an archive of a model-based agent"):
         ACHGNDynaCrossQ.load(tmp_path / "crossq")
     with pytest.raises(WorldModelMismatchError, match="saved by ACHGNDyna, not ACHGNDynaTQC"):
         ACHGNDynaTQC.load(tmp_path / "sac_dyna")

@@ -87,7 +87,7 @@ def test_load_without_env_rebuilds_the_world_model_and_its_rewards(tmp_path, env
 
 def test_cross_loading_is_refused_clearly(tmp_path):
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}).save(tmp_path / "sac")
-    with pytest.raises(WorldModelMismatchError, match=r"not an archive of a Dyna agent.*SAC\.load"):
+    with pytest.raises(WorldModelMismatchError, match=r"not an archive of a model-based agent.*SAC\.load"):
         ACHGNDyna.load(tmp_path / "sac")
     model = agent("Pendulum-v1")
     model.learn(120)

@@ -341,3 +341,26 @@ def test_crossq_and_tqc_runs_build_their_agent(algo, dyna, tmp_path):
     assert summary["timesteps"] == 200
     assert (summary["world_model_failures"] == 0) is dyna  # only a Dyna agent has a world model
     assert (summary["world_model_replay_mae"] is not None) is dyna
+
+
+def test_dreamer_specs_and_runs(tmp_path):
+    assert rl.split_algo("dreamer:lnn") == ("dreamer", "lnn")
+    assert rl.algo_label("dreamer:achgn[imagination_horizon=8]") == "ACHGNDreamer-achgn[imagination_horizon=8]"
+    assert rl.base_of("dreamer:achgn", frozenset()) is None  # no model-free base to compare with
+    for bad in ("dreamer", "dreamer:ppo"):
+        with pytest.raises(ValueError, match="dreamer:<world model>"):
+            rl.parse_algo(bad)
+    # SB3 writes into the policy_kwargs it is given (use_sde): the run's JSON must record the preset's own.
+    preset = replace(
+        rl.PRESETS["smoke"], system_timesteps={"pendulum": 200}, eval_freq=200, learning_starts=100,
+        sac_kwargs={"policy_kwargs": {"net_arch": [32, 32]}},
+        dreamer_kwargs={"model_train_freq": 50, "model_gradient_steps": 5, "imagination_horizon": 2, "batch_size": 8},
+    )  # fmt: skip
+    summary = rl.run_one("pendulum", "dreamer:dnn", 0, preset, tmp_path)
+    assert summary["preset"]["sac_kwargs"] == {"policy_kwargs": {"net_arch": [32, 32]}}
+    assert summary["preset"]["dreamer_kwargs"]["imagination_horizon"] == 2
+    assert summary["world_model_failures"] == 0 and summary["world_model_replay_mae"] is not None
+    path = rl.run_path(tmp_path, "pendulum", "dreamer:dnn", 0)
+    rl.check_finished_run(path, preset, "pendulum")  # the same settings resume
+    with pytest.raises(ValueError, match="dreamer_kwargs"):
+        rl.check_finished_run(path, replace(preset, dreamer_kwargs={}), "pendulum")

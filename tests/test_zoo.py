@@ -21,6 +21,7 @@ from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import SAC
 
 from sb3_achgn import enjoy, train
+from sb3_achgn.dreamer import ACHGNDreamer
 from sb3_achgn.dyna import ACHGNDyna, ACHGNDynaTQC, DynaMixin
 from sb3_achgn.envs import SYSTEMS
 
@@ -150,6 +151,46 @@ def test_every_entry_builds_its_model_through_rl_zoo3_and_trains(algo, env_id, t
     if algo in BASES:  # the world model was refit (held out, early-stopped) and imagination ran
         assert model.last_refit.steps >= 1 and model.world_model_trainer.total_steps >= 1
         assert model.last_imagination["imagined_transitions"] > 0
+
+
+# The Dreamer's tiny budget: a refit of 2 steps at step 32, then behaviour updates through 2-step imaginations.
+DREAMER_TINY = {
+    "learning_starts": 32, "model_learning_starts": 32, "model_train_freq": 32, "model_gradient_steps": 2,
+    "model_batch_size": 4, "model_window": 2, "imagination_horizon": 2, "batch_size": 8,
+}  # fmt: skip
+
+
+def test_dreamer_entries_are_constructor_arguments_at_the_reference_ratios():
+    config = load_config("achgn_dreamer")
+    assert set(config) == {"default", *ENVS}
+    for env_id, hyperparams in config.items():
+        assert set(hyperparams) - ZOO_KEYS <= ACHGNDreamer.keywords(), env_id
+        assert isinstance(hyperparams["n_timesteps"], float | int), env_id
+        # 10 world-model updates and 1 behaviour update per environment step, as the reference learner
+        assert hyperparams["model_gradient_steps"] / hyperparams["model_train_freq"] == 10, env_id
+        assert hyperparams["gradient_steps"] / hyperparams["train_freq"] == 1, env_id
+    # the file's default entry is the constructor's defaults, written out
+    built = ACHGNDreamer("MlpPolicy", "pendulum")
+    for key, value in config["default"].items():
+        if key not in ZOO_KEYS | {"world_model"}:
+            attribute = getattr(built, key)
+            assert getattr(attribute, "frequency", attribute) == value, key
+    assert built.world_model_name == config["default"]["world_model"]
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_every_dreamer_entry_builds_through_rl_zoo3_and_trains(env_id, tmp_path):
+    train.register()
+    manager = ExperimentManager(
+        argparse.Namespace(), "achgn_dreamer", env_id, str(tmp_path), n_timesteps=40, eval_freq=-1,
+        hyperparams={**DREAMER_TINY, "policy_kwargs": "dict(net_arch=[32, 32])"}, seed=0, log_interval=-1, verbose=0,
+        device="cpu", config=str(train.config_file("achgn_dreamer")),
+    )  # fmt: skip
+    model, _ = manager.setup_experiment()
+    assert type(model) is ACHGNDreamer and model.imagination_horizon == 2
+    assert model.return_lambda == entry("achgn_dreamer", env_id)["return_lambda"]
+    manager.learn(model)
+    assert model.num_timesteps == 40 and model.last_refit is not None and model._n_updates > 0
 
 
 # -- the command lines ---------------------------------------------------------------------------------------------

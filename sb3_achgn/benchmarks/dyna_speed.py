@@ -64,7 +64,7 @@ class Transitions(NamedTuple):
     timeouts: np.ndarray
 
 
-def _vec_env(env_id: str, seed: int) -> VecEnv:
+def vec_env(env_id: str, seed: int) -> VecEnv:
     return make_vec_env(env_id, n_envs=1, seed=seed)
 
 
@@ -121,10 +121,8 @@ def bench_step_cost(
     defaults = {"n_elites": min(5, ensemble_size), "model_learning_starts": learning_starts}
     keywords = _dyna_keywords(own, defaults, dyna_kwargs)
     sac_keywords = {key: value for key, value in keywords.items() if key in SAC_KEYWORDS}
-    dynas = {
-        name: ACHGNDyna("MlpPolicy", _vec_env(env_id, seed), world_model=name, **keywords) for name in world_models
-    }
-    agents: dict[str, BaseAlgorithm] = {"sac": SAC("MlpPolicy", _vec_env(env_id, seed), **sac_keywords), **dynas}
+    dynas = {name: ACHGNDyna("MlpPolicy", vec_env(env_id, seed), world_model=name, **keywords) for name in world_models}
+    agents: dict[str, BaseAlgorithm] = {"sac": SAC("MlpPolicy", vec_env(env_id, seed), **sac_keywords), **dynas}
     some = next(iter(dynas.values()))
     warmup = some.model_learning_starts + some.model_train_freq + 1  # past the learning starts, through 2 refits
     for agent in agents.values():
@@ -240,7 +238,7 @@ def refit_agent(
     # One branch per step: the imagined buffer is allocated at set-up, and imagination is not timed here.
     defaults = {"n_elites": min(5, ensemble_size), "branches_per_step": 1}
     agent = ACHGNDyna(
-        "MlpPolicy", _vec_env(env_id, seed), world_model=world_model, **_dyna_keywords(own, defaults, dyna_kwargs)
+        "MlpPolicy", vec_env(env_id, seed), world_model=world_model, **_dyna_keywords(own, defaults, dyna_kwargs)
     )
     agent.set_logger(Logger(folder=None, output_formats=[]))  # _refit records world_model/...; no learn() set one
     fill_replay_buffer(agent.replay_buffer, transitions, n_transitions)

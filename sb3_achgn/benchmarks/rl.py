@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--systems", help="comma-separated short names or Gymnasium ids (default: the preset's)")
     parser.add_argument(
         "--algos", help="comma-separated: sac, crossq, tqc, a world model (ACHGNDyna: achgn, dnn_residual, ...), "
-        "crossq:<model>, tqc:<model>, each optionally name[key=value,...]",
+        "crossq:<model>, tqc:<model>, dreamer:<model> (ACHGNDreamer), each optionally name[key=value,...]",
     )  # fmt: skip
     parser.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
     parser.add_argument("--timesteps", type=int, help="steps per run on every system (replaces per-system budgets)")
@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--dyna-kwargs", nargs="+", metavar="KEY=VALUE",
         help="Dyna keywords for every Dyna algorithm, e.g. rollout_horizon=5 real_ratio=0.25",
+    )  # fmt: skip
+    parser.add_argument(
+        "--dreamer-kwargs", nargs="+", metavar="KEY=VALUE",
+        help="ACHGNDreamer keywords for every dreamer:<model> algorithm, e.g. model_gradient_steps=2000",
     )  # fmt: skip
     parser.add_argument("--threshold", action="extend", nargs="+", default=[], metavar="SYSTEM=VALUE")
     parser.add_argument("--regret", choices=("global", "local"), default="global")
@@ -186,6 +190,8 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
         changes["sac_kwargs"] = _keywords(args.sac_kwargs, "--sac-kwargs")
     if args.dyna_kwargs is not None:
         changes["dyna_kwargs"] = _keywords(args.dyna_kwargs, "--dyna-kwargs")
+    if args.dreamer_kwargs is not None:
+        changes["dreamer_kwargs"] = _keywords(args.dreamer_kwargs, "--dreamer-kwargs")
     preset = replace(preset, **changes)
     if not (preset.systems and preset.algos and preset.seeds):
         raise ValueError("nothing to run: give at least one system, one algorithm and one seed")

@@ -19,7 +19,7 @@ from rliable import library as rly_library
 from rliable import metrics as rly_metrics
 from scipy import stats
 
-from sb3_achgn.benchmarks.rl_presets import parse_algo, split_algo
+from sb3_achgn.benchmarks.rl_presets import DREAMER, parse_algo, split_algo
 from sb3_achgn.benchmarks.rl_runs import Run
 from sb3_achgn.utils.cli import format_assignments
 
@@ -157,7 +157,7 @@ def base_of(spec: str, dyna_keywords: frozenset[str]) -> str | None:
     model-free spec). ``"crossq:achgn[gradient_steps=4,real_ratio=0.2]"`` -> ``"crossq[gradient_steps=4]"``."""
     name, extra = parse_algo(spec)
     base, world = split_algo(name)
-    if world is None:
+    if world is None or base == DREAMER:  # the Dreamer is model-based through and through: it has no base
         return None
     agent = {key: value for key, value in extra.items() if key not in dyna_keywords}
     return base + (f"[{','.join(format_assignments(agent))}]" if agent else "")

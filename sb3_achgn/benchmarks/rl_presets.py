@@ -20,6 +20,8 @@ BASE_AGENTS = {"sac": "SAC", "crossq": "CrossQ", "tqc": "TQC"}
 """The model-free agents, by their names here and their labels."""
 DYNA_AGENTS = {"sac": "ACHGNDyna", "crossq": "ACHGNDynaCrossQ", "tqc": "ACHGNDynaTQC"}
 """The Dyna class over each of them (sb3_achgn.dyna)."""
+DREAMER = "dreamer"
+"""The family of ACHGNDreamer (sb3_achgn.dreamer): ``dreamer:<world model>``, which has no model-free base."""
 
 
 @dataclass(frozen=True)
@@ -29,8 +31,8 @@ class RLPreset:
     systems: tuple[str, ...]
     """Systems (short names) or Gymnasium ids."""
     algos: tuple[str, ...]
-    """``sac``/``crossq``/``tqc``, world-model names (ACHGNDyna) and ``crossq:<model>`` / ``tqc:<model>``, each
-    optionally with keywords in brackets."""
+    """``sac``/``crossq``/``tqc``, world-model names (ACHGNDyna), ``crossq:<model>`` / ``tqc:<model>`` and
+    ``dreamer:<model>`` (ACHGNDreamer), each optionally with keywords in brackets."""
     seeds: tuple[int, ...]
     """One run per seed and (system, algorithm)."""
     timesteps: int
@@ -44,9 +46,12 @@ class RLPreset:
     max_episode_steps: int | None = None
     """Shorter episodes than the env's own (None: the env's)."""
     sac_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Agent keywords shared by every algorithm (each Dyna agent is its base agent plus its own)."""
+    """Agent keywords shared by every algorithm (each Dyna agent is its base agent plus its own; the Dreamer takes
+    them too: ``gradient_steps``, ``policy_kwargs``, ``batch_size`` ...)."""
     dyna_kwargs: dict[str, Any] = field(default_factory=dict)
     """ACHGNDyna keywords for every Dyna algorithm."""
+    dreamer_kwargs: dict[str, Any] = field(default_factory=dict)
+    """ACHGNDreamer keywords for every ``dreamer:<model>`` algorithm."""
     system_timesteps: dict[str, int] = field(default_factory=dict)
     """Per-system budgets that replace ``timesteps`` (every algorithm of a system gets the same)."""
 
@@ -56,7 +61,11 @@ class RLPreset:
 
 
 #: The preset fields that shape one run besides its budget (recorded in its JSON; a resume must match them).
-RUN_SETTINGS = ("eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs")
+RUN_SETTINGS = (
+    "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs", "dreamer_kwargs",
+)  # fmt: skip
+#: Settings added after runs were first recorded, with the value that those runs had.
+LATER_SETTINGS: dict[str, Any] = {"dreamer_kwargs": {}}
 
 
 PRESETS: dict[str, RLPreset] = {
@@ -98,15 +107,16 @@ def split_top_level(text: str) -> list[str]:
 
 
 def split_algo(name: str) -> tuple[str, str | None]:
-    """The base agent and the world model: ``"crossq:achgn"`` -> ``("crossq", "achgn")``, ``"achgn"`` ->
-    ``("sac", "achgn")``, ``"tqc"`` -> ``("tqc", None)``."""
+    """The base agent (or ``dreamer``) and the world model: ``"crossq:achgn"`` -> ``("crossq", "achgn")``,
+    ``"achgn"`` -> ``("sac", "achgn")``, ``"tqc"`` -> ``("tqc", None)``, ``"dreamer:lnn"`` -> ``("dreamer", "lnn")``."""
     base, sep, world = name.partition(":")
     if not sep and base not in BASE_AGENTS:
         base, world = "sac", name
-    if base not in BASE_AGENTS or (world and world not in WORLD_MODELS) or (sep and not world):
+    known = base in BASE_AGENTS or (base == DREAMER and world)
+    if not known or (world and world not in WORLD_MODELS) or (sep and not world):
         raise ValueError(
             f"unknown algorithm {name!r}: use {', '.join(BASE_AGENTS)}, a world-model name ({', '.join(WORLD_MODELS)})"
-            " for ACHGNDyna, or crossq:<world model> / tqc:<world model>"
+            " for ACHGNDyna, crossq:<world model> / tqc:<world model>, or dreamer:<world model> for ACHGNDreamer"
         )
     return base, world or None
 
@@ -123,10 +133,12 @@ def parse_algo(spec: str) -> tuple[str, dict[str, Any]]:
 
 
 def algo_label(spec: str) -> str:
-    """A reader's name: ``"crossq:achgn[real_ratio=0.2]"`` -> ``"ACHGNDynaCrossQ-achgn[real_ratio=0.2]"``."""
+    """A reader's name: ``"crossq:achgn[real_ratio=0.2]"`` -> ``"ACHGNDynaCrossQ-achgn[real_ratio=0.2]"``,
+    ``"dreamer:lnn"`` -> ``"ACHGNDreamer-lnn"``."""
     name, _ = parse_algo(spec)
     base, world = split_algo(name)
-    label = BASE_AGENTS[base] if world is None else f"{DYNA_AGENTS[base]}-{world}"
+    agent = "ACHGNDreamer" if base == DREAMER else DYNA_AGENTS.get(base)
+    label = BASE_AGENTS[base] if world is None else f"{agent}-{world}"
     return label + (spec[spec.index("[") :].strip() if "[" in spec else "")
 
 

@@ -3,6 +3,7 @@ runs back (docs/benchmarks.md, "Reinforcement-learning benchmark")."""
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import dataclass
@@ -12,7 +13,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_achgn.benchmarks.rl_presets import DYNA_AGENTS, RUN_SETTINGS, RLPreset, parse_algo, run_path, split_algo
+from sb3_achgn.benchmarks.rl_presets import (
+    DREAMER,
+    DYNA_AGENTS,
+    LATER_SETTINGS,
+    RUN_SETTINGS,
+    RLPreset,
+    parse_algo,
+    run_path,
+    split_algo,
+)
 from sb3_achgn.envs.registration import resolve_env_id
 
 RUN_COLUMNS = ("kind", "timestep", "return", "return_std", "wall_s")
@@ -39,24 +49,31 @@ def run_one(
     from stable_baselines3.common.evaluation import evaluate_policy
 
     from sb3_achgn import dyna as dyna_agents
+    from sb3_achgn.dreamer import ACHGNDreamer
 
     th.set_num_threads(torch_threads)
     env_id = resolve_env_id(system)
-    name, extra = parse_algo(algo)
+    name, extra = parse_algo(algo)  # parsed anew: SB3 may write into it
     env_kwargs = {} if preset.max_episode_steps is None else {"max_episode_steps": preset.max_episode_steps}
     env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
     eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs)
     # SAC's updates per step are the same for every algorithm (SB3's 1 unless the preset or a bracket says), so
     # that ACHGNDyna's own default of 10 does not stand in for the model's contribution.
+    # Deep copies: SB3 writes into the dicts it is given (``policy_kwargs["use_sde"]``), and this run's JSON
+    # records the preset's own.
     kwargs: dict[str, Any] = {
-        "learning_starts": preset.learning_starts, "gradient_steps": 1, **preset.sac_kwargs, "seed": seed
+        "learning_starts": preset.learning_starts, "gradient_steps": 1, **copy.deepcopy(preset.sac_kwargs),
+        "seed": seed,
     }  # fmt: skip
     base, world = split_algo(name)
     if world is None:
         agent = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[base]
         model = agent("MlpPolicy", env, device="cpu", **{**kwargs, **extra})
+    elif base == DREAMER:  # its model's first refit when its behaviour learning starts (its default)
+        dreamer = copy.deepcopy(preset.dreamer_kwargs)
+        model = ACHGNDreamer("MlpPolicy", env, device="cpu", world_model=world, **{**kwargs, **dreamer, **extra})
     else:
-        dyna = {"model_learning_starts": preset.learning_starts, **preset.dyna_kwargs}
+        dyna = {"model_learning_starts": preset.learning_starts, **copy.deepcopy(preset.dyna_kwargs)}
         agent = getattr(dyna_agents, DYNA_AGENTS[base])
         model = agent("MlpPolicy", env, device="cpu", world_model=world, **{**kwargs, **dyna, **extra})
 
@@ -133,7 +150,8 @@ def replay_model_error(model: Any, seed: int, n_windows: int = 256, steps: int =
 def check_finished_run(path: Path, preset: RLPreset, system: str) -> None:
     """Raise if the finished run at ``path`` was made with other settings than ``preset`` asks for ``system``."""
     meta = json.loads(path.with_suffix(".json").read_text())
-    recorded = {"timesteps": meta["timesteps"], **{k: meta["preset"].get(k) for k in RUN_SETTINGS}}
+    settings = {key: meta["preset"].get(key, LATER_SETTINGS.get(key)) for key in RUN_SETTINGS}
+    recorded = {"timesteps": meta["timesteps"], **settings}
     wanted = {"timesteps": preset.steps_for(system), **{k: getattr(preset, k) for k in RUN_SETTINGS}}
     differ = [f"{key} {recorded[key]!r} (asked: {wanted[key]!r})" for key in wanted if recorded[key] != wanted[key]]
     if differ:

@@ -19,6 +19,10 @@ system, seed and kind of actions, alternating the two in one process; medians ov
 Section ``dyna`` (``dyna_speed``): ACHGNDyna's wall-clock per environment step against SB3's SAC at the same
 updates per step, one row per world model, alternating rounds in one process; and the wall-clock of one world-model
 refit (a fixed number of gradient steps) with the replay buffer filled to 1e4 and to 1e6 transitions, and their ratio.
+
+Section ``dreamer`` (``dreamer_speed``): ACHGNDreamer's wall-clock per environment step against SAC at one update per
+step (a behaviour update through the model for the Dreamer), with its world model's updates per step on top, one row
+per world model, alternating rounds in one process.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from rich.console import Console
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
+from sb3_achgn.benchmarks.dreamer_speed import bench_dreamer_step_cost, dreamer_markdown
 from sb3_achgn.benchmarks.dyna_speed import bench_refit_cost, bench_step_cost, dyna_markdown
 from sb3_achgn.benchmarks.world_model_speed import (
     bench_ensemble,
@@ -51,7 +56,7 @@ from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
 
-SECTIONS = ("world_model", "ensemble", "dyna", "data")
+SECTIONS = ("world_model", "ensemble", "dyna", "dreamer", "data")
 """The report's sections, in order; ``--only`` picks one."""
 
 
@@ -169,6 +174,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--dyna-refit-steps", type=int, default=500, help="dyna refit cost: gradient steps per refit")
     parser.add_argument("--dyna-device", default="cpu", help="dyna section: torch device")
+    parser.add_argument("--dreamer-system", default="pendulum", help="dreamer section: the system or Gymnasium id")
+    parser.add_argument("--dreamer-world-models", default="achgn,dnn", help="dreamer section: comma-separated")
+    parser.add_argument(
+        "--dreamer-model-updates", type=int, default=10, help="dreamer section: world-model updates per env step"
+    )
+    parser.add_argument("--dreamer-model-train-freq", type=int, default=250, help="dreamer section: steps per refit")
+    parser.add_argument("--dreamer-steps", type=int, default=250, help="dreamer section: steps per round (a multiple)")
+    parser.add_argument("--dreamer-learning-starts", type=int, default=500, help="dreamer section: learning starts")
+    parser.add_argument(
+        "--dreamer-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
+        help="dreamer section: further ACHGNDreamer keywords, e.g. --dreamer-kwargs imagination_horizon=8",
+    )  # fmt: skip
     parser.add_argument("--torch-threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--output", type=Path, default=None, help="folder for speed.json and speed.md")
     args = parser.parse_args(argv)
@@ -219,6 +236,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ],
         }  # fmt: skip
         sections.append(dyna_markdown(report["dyna"]))
+    if args.only in ("all", "dreamer"):
+        report["dreamer"] = bench_dreamer_step_cost(
+            args.dreamer_system, tuple(args.dreamer_world_models.split(",")), args.dreamer_model_updates,
+            args.dreamer_model_train_freq, args.dreamer_steps, args.repeats, args.dreamer_learning_starts,
+            parse_assignments(args.dreamer_kwargs, "--dreamer-kwargs item"), device=args.dyna_device,
+        )  # fmt: skip
+        sections.append(dreamer_markdown(report["dreamer"]))
     if args.only in ("all", "data"):
         settings = {key: getattr(args, key) for key in ("batched_trajectories", "loop_trajectories", "length")}
         settings.update(repeats=args.repeats, threads=args.threads)

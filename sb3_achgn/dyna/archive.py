@@ -20,7 +20,8 @@ class WorldModelMismatchError(ValueError):
 
 
 class DynaArchiveMixin:
-    """``save`` and ``load`` of a Dyna agent (the world model, its optimizer and the learned heads ride along)."""
+    """``save`` and ``load`` of a model-based agent, Dyna or Dreamer (the world model, its optimizer and the learned
+    heads ride along)."""
 
     def _excluded_save_params(self) -> list[str]:
         return [
@@ -66,9 +67,9 @@ class DynaArchiveMixin:
         if "_model_setting" not in data or state_bytes is None:
             algorithm = data.get("policy_class", {}).get(":type:", "unknown") if data else "no data"
             raise WorldModelMismatchError(
-                f"{path} is not an archive of a Dyna agent (it holds no world model; policy: {algorithm}): load it "
-                f"with its own class (stable_baselines3.SAC.load, sb3_contrib.CrossQ.load, ...), or train a "
-                f"{cls.__name__}"
+                f"{path} is not an archive of a model-based agent (ACHGNDyna*, ACHGNDreamer: it holds no world "
+                f"model; policy: {algorithm}): load it with its own class (stable_baselines3.SAC.load, "
+                f"sb3_contrib.CrossQ.load, ...), or train a {cls.__name__}"
             )
         saved_by = data.get("dyna_agent", "ACHGNDyna")  # archives from before the mixin are ACHGNDyna's
         if saved_by != cls.__name__:

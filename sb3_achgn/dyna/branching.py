@@ -68,27 +68,3 @@ class BranchingMixin:
         self.last_imagination = stats
         for key, value in stats.items():
             self.logger.record(f"dyna/{key}", value)
-
-    def _to_env_action(self, action: th.Tensor) -> th.Tensor:
-        """Actions in [-1, 1] (the buffer's) to the env's units, in torch (``policy.unscale_action``)."""
-        low = th.as_tensor(self.action_space.low, dtype=action.dtype, device=action.device)
-        high = th.as_tensor(self.action_space.high, dtype=action.dtype, device=action.device)
-        return low + 0.5 * (action + 1.0) * (high - low)
-
-    def _imagined_reward(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        if self.reward_source == "learned":
-            return self.reward_head(obs.float(), action.float(), next_obs.float())
-        env_action = self._to_env_action(action)
-        if self.reward_source == "env":
-            return self._physics_spec.reward(obs.double(), env_action.double(), next_obs.double()).float()
-        reward_fn = self.reward_fn if self.reward_source == "reward_fn" else self._task.reward
-        return th.as_tensor(reward_fn(obs, env_action, next_obs), dtype=th.float32)
-
-    def _imagined_done(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        source = self.termination_source
-        if source in ("termination_fn", "closed_form"):
-            function = self.termination_fn if source == "termination_fn" else self._task.termination
-            return th.as_tensor(function(obs, self._to_env_action(action), next_obs), dtype=th.float32)
-        if source == "learned":
-            return (self.termination_head(next_obs.float()) > 0).float()
-        return th.zeros(len(obs), device=obs.device)

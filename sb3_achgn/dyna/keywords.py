@@ -59,24 +59,24 @@ def check_horizon_schedule(schedule: Any) -> None:
     )
 
 
-def check_dyna_keywords(agent: Any) -> None:
-    """Refuse a Dyna agent's keywords that would silently do something else than asked, naming the fix."""
-    at_least_one = {
-        "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
-        "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
-        "model_eval_every": agent.model_eval_every, "model_max_windows": agent.model_max_windows,
-        "rollout_freq": agent.rollout_freq, "branches_per_step": agent.branches_per_step,
-        "imagined_buffer_steps": agent.imagined_buffer_steps, "ensemble_size": agent.ensemble_size,
-    }  # fmt: skip
-    for name, value in at_least_one.items():
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-            raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
-    for name, value in {
-        "model_learning_starts": agent.model_learning_starts,
-        "model_patience": agent.model_patience,
-    }.items():
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-            raise ValueError(f"{name} must be an integer of at least 0, got {value!r}")
+def _check_integers(values: dict[str, Any], least: int) -> None:
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+            raise ValueError(f"{name} must be an integer of at least {least}, got {value!r}")
+
+
+def check_model_keywords(agent: Any) -> None:
+    """Refuse a model-based agent's world-model keywords that would silently do something else than asked."""
+    _check_integers(
+        {
+            "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
+            "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
+            "model_eval_every": agent.model_eval_every, "model_max_windows": agent.model_max_windows,
+            "ensemble_size": agent.ensemble_size,
+        },
+        1,
+    )  # fmt: skip
+    _check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
     if agent.world_model_class is not None and agent.ensemble_size > 1:
@@ -84,10 +84,21 @@ def check_dyna_keywords(agent: Any) -> None:
             f"an ensemble is built from a registered world model name, not the class {agent.world_model_name}: "
             "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
         )
-    if not 0.0 <= agent.real_ratio <= 1.0:
-        raise ValueError(f"real_ratio must be in [0, 1], got {agent.real_ratio}")
     if not 0.0 < agent.model_holdout_fraction < 1.0:
         raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
+
+
+def check_dyna_keywords(agent: Any) -> None:
+    """Refuse a Dyna agent's imagination keywords that would silently do something else than asked, naming the fix."""
+    _check_integers(
+        {
+            "rollout_freq": agent.rollout_freq, "branches_per_step": agent.branches_per_step,
+            "imagined_buffer_steps": agent.imagined_buffer_steps,
+        },
+        1,
+    )  # fmt: skip
+    if not 0.0 <= agent.real_ratio <= 1.0:
+        raise ValueError(f"real_ratio must be in [0, 1], got {agent.real_ratio}")
     if not (isinstance(agent.clip_sigma, int | float) and agent.clip_sigma > 0 and math.isfinite(agent.clip_sigma)):
         raise ValueError(f"clip_sigma must be a positive number of standard deviations, got {agent.clip_sigma!r}")
     if agent.max_disagreement is not None and not agent.max_disagreement > 0:

@@ -1,0 +1,341 @@
+"""What every model-based agent here shares: a world model refit on the agent's replay buffer, and the rewards and
+terminations of imagined transitions.
+
+:class:`WorldModelMixin` is put before an SB3 off-policy agent's class. The Dyna agents
+(:class:`sb3_achgn.dyna.mixin.DynaMixin`: imagined transitions in the agent's batches) and the Dreamer
+(:class:`sb3_achgn.dreamer.ACHGNDreamer`: the actor trained through the model) both stand on it, so the world model
+is built, refit, saved and loaded (:class:`~sb3_achgn.dyna.archive.DynaArchiveMixin`) the same way in each.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import MaybeCallback
+from torch.nn import functional as F
+
+from sb3_achgn.data.dataset import Windows
+from sb3_achgn.dyna.archive import DynaArchiveMixin
+from sb3_achgn.dyna.imagination import RewardHead, TerminationHead, TransitionFn
+from sb3_achgn.dyna.keywords import check_model_keywords
+from sb3_achgn.dyna.windows import sample_refit_windows
+from sb3_achgn.envs.registration import resolve_env_id
+from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
+from sb3_achgn.envs.task_functions import task_functions
+from sb3_achgn.world_models import (
+    RefitResult,
+    TrainingDivergedError,
+    WorldModel,
+    WorldModelEnsemble,
+    WorldModelTrainer,
+    check_spaces,
+    make_world_model,
+)
+
+SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")
+MODEL_MAX_HOLDOUT = 1000
+"""The most held-out windows of a refit (MBPO holds out at most 5000 transitions)."""
+
+
+class WorldModelMixin(DynaArchiveMixin):
+    """A world model for an SB3 off-policy agent: built from the env, refit on the replay buffer, saved with it.
+
+    Put it (or a mixin built on it) before the agent's class. The world model (AC-HGN by default; an ensemble of
+    ``ensemble_size`` members with ``n_elites`` elites, MBPO's) is refit on windows of the agent's replay buffer,
+    warm-started and early-stopped on the newest windows, held out (:meth:`WorldModelTrainer.refit`). It sees
+    actions as the buffer stores them (rescaled to [-1, 1]) and raw observations (under ``VecNormalize`` too).
+
+    Rewards of imagined transitions: the seven sb3_achgn systems' batched reward (``physics_spec.reward``); else
+    ``reward_fn``; else a closed form shipped for the Gymnasium task (:mod:`sb3_achgn.envs.task_functions`);
+    else a learned reward head. Terminations: ``termination_fn``; else the task's closed form; else never while
+    the real buffer holds no termination (tasks that only truncate); else a learned head. ``reward_source`` and
+    ``termination_source`` say which is used. All of them are torch functions, differentiable where they are
+    smooth (the seven systems' reward, the closed forms, the learned reward head).
+
+    :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...) or a
+        :class:`WorldModel` subclass (``ensemble_size=1`` only).
+    :param world_model_kwargs: keyword arguments of the world model (of each member).
+    :param ensemble_size: members of the world-model ensemble (1: a single model).
+    :param n_elites: members that predict (a random elite per imagined transition or trajectory).
+    :param model_train_freq: environment steps between world-model refits.
+    :param model_gradient_steps: the most world-model gradient steps of one refit (it stops early on the held-out
+        windows after ``model_patience`` checks without improvement, every ``model_eval_every`` steps).
+    :param model_batch_size: windows per world-model gradient step (per member).
+    :param model_window: steps per training window (the unroll trained through).
+    :param model_learning_starts: environment steps before the first refit.
+    :param model_learning_rate: world-model learning rate (None: the model's recommended one).
+    :param model_patience: held-out checks without improvement before a refit stops (0: never early).
+    :param model_eval_every: gradient steps between held-out checks in a refit.
+    :param model_holdout_fraction: the newest share of the replay buffer held out of training at each refit.
+    :param model_max_windows: the most training windows cut from the buffer per refit (its cost stays flat).
+    :param reward_fn: ``(obs, action, next_obs) -> reward`` on batches of torch tensors, actions in the env's units.
+    :param termination_fn: ``(obs, action, next_obs) -> terminated`` (bool or 0/1), likewise.
+    :param agent_kwargs: the base agent's keywords, unchanged.
+    """
+
+    def __init__(
+        self,
+        policy: str | type,
+        env: gym.Env | Any | str,
+        *,
+        world_model: str | type[WorldModel] = "achgn",
+        world_model_kwargs: dict[str, Any] | None = None,
+        ensemble_size: int = 7,
+        n_elites: int = 5,
+        model_train_freq: int = 250,
+        model_gradient_steps: int = 500,
+        model_batch_size: int = 64,
+        model_window: int = 4,
+        model_learning_starts: int = 250,
+        model_learning_rate: float | None = None,
+        model_patience: int = 5,
+        model_eval_every: int = 50,
+        model_holdout_fraction: float = 0.1,
+        model_max_windows: int = 20_000,
+        reward_fn: TransitionFn | None = None,
+        termination_fn: TransitionFn | None = None,
+        _init_setup_model: bool = True,
+        **agent_kwargs: Any,
+    ) -> None:
+        if isinstance(env, str):
+            env = resolve_env_id(env)  # the seven systems' short names work here too
+        if env is not None:  # None when SB3's `load` rebuilds the agent: the spaces come from the archive
+            spaces_of = gym.make(env) if isinstance(env, str) else env
+            check_spaces(spaces_of.observation_space, spaces_of.action_space)
+        self.world_model_name = world_model if isinstance(world_model, str) else world_model.__name__
+        self.world_model_class = None if isinstance(world_model, str) else world_model
+        self.world_model_kwargs = dict(world_model_kwargs or {})
+        self.ensemble_size, self.n_elites = ensemble_size, n_elites
+        self.model_train_freq, self.model_gradient_steps = model_train_freq, model_gradient_steps
+        self.model_batch_size, self.model_window = model_batch_size, model_window
+        self.model_learning_starts, self.model_learning_rate = model_learning_starts, model_learning_rate
+        self.model_patience, self.model_eval_every = model_patience, model_eval_every
+        self.model_holdout_fraction, self.model_max_windows = model_holdout_fraction, model_max_windows
+        self.reward_fn, self.termination_fn = reward_fn, termination_fn
+        check_model_keywords(self)
+        self.world_model_failures = 0
+        self._last_model_train: int | None = None  # no refit yet: the first is due at model_learning_starts
+        self._seen_termination = False
+        self.last_refit: RefitResult | None = None
+        """What the latest successful refit did (held-out MAE before and after, steps, seconds)."""
+        self._model_setting: dict[str, Any] | None = None
+        """What rebuilds the world model and its reward source (sizes, dt, system, task id): set from the env
+        once, saved, and used by ``load`` when there is no env."""
+        self.dyna_agent = type(self).__name__
+        """The agent class that saved an archive (``load`` refuses another one's)."""
+        super().__init__(policy, env, _init_setup_model=False, **agent_kwargs)
+        if _init_setup_model:
+            self._setup_model()
+
+    @classmethod
+    def keywords(cls) -> frozenset[str]:
+        """Every keyword the constructor takes by name: the mixins' and the base agent's (not ``policy``, ``env``).
+
+        ``inspect.signature(cls.__init__)`` shows only ``**kwargs`` for the thin subclasses; this walks the classes.
+        """
+        names: set[str] = set()
+        for klass in cls.__mro__:
+            if "__init__" in vars(klass) and klass is not object:
+                for parameter in inspect.signature(klass.__init__).parameters.values():
+                    if parameter.kind in (parameter.POSITIONAL_OR_KEYWORD, parameter.KEYWORD_ONLY):
+                        names.add(parameter.name)
+        return frozenset(names - {"self", "policy", "env"})
+
+    # -- set-up --------------------------------------------------------------------------------------------------
+    def _env_attr(self, name: str) -> Any:
+        if self.env is None:
+            return None
+        try:
+            return self.env.get_attr(name, 0)[0]
+        except AttributeError:
+            return None
+
+    def _read_model_setting(self, obs_dim: int, act_dim: int) -> dict[str, Any]:
+        spec = self._env_attr("physics_spec")
+        dt = self._env_attr("dt")
+        env_spec = self._env_attr("spec")
+        if spec is None and not dt:
+            raise ValueError(
+                f"{type(self).__name__} needs the environment's time step: {self.env} has no `dt` (MuJoCo and "
+                "Gymnasium's classic-control envs have one); wrap it to provide `dt`"
+            )
+        return {
+            "obs_dim": obs_dim, "act_dim": act_dim, "dt": float(spec.dt if spec is not None else dt),
+            "system": spec.name if spec is not None else None, "env_id": env_spec.id if env_spec is not None else None,
+        }  # fmt: skip
+
+    def _build_world_model(self, setting: dict[str, Any], spec: PhysicsSpec | None) -> WorldModel:
+        kwargs = self.world_model_kwargs
+        if self.world_model_class is not None:
+            return self.world_model_class(
+                setting["obs_dim"], setting["act_dim"], setting["dt"], physics_spec=spec, **kwargs
+            )
+        if spec is not None:
+            where: dict[str, Any] = {"system": spec}
+        else:
+            where = {"obs_dim": setting["obs_dim"], "act_dim": setting["act_dim"], "dt": setting["dt"]}
+        if self.ensemble_size == 1:
+            return make_world_model(self.world_model_name, **where, **kwargs)
+        return WorldModelEnsemble(
+            self.world_model_name, self.ensemble_size, self.n_elites, seed=self.seed, **where, **kwargs
+        )
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        obs_dim, act_dim = check_spaces(self.observation_space, self.action_space)
+        if self._model_setting is None:  # a new agent; `load` restores the saved setting before calling this
+            self._model_setting = self._read_model_setting(obs_dim, act_dim)
+        setting = self._model_setting
+        spec = get_physics_spec(setting["system"]) if setting["system"] is not None else None
+        self._physics_spec = spec
+        self._task = task_functions(setting["env_id"])
+        self.world_model = self._build_world_model(setting, spec).to(self.device)
+        self.world_model_trainer = WorldModelTrainer(
+            self.world_model, gradient_steps=self.model_gradient_steps, batch_size=self.model_batch_size,
+            learning_rate=self.model_learning_rate, eval_every=self.model_eval_every, patience=self.model_patience,
+            progress_bar=False, device=str(self.device), seed=self.seed or 0,
+        )  # fmt: skip
+        self.reward_head = RewardHead(obs_dim, act_dim).to(self.device)
+        self.termination_head = TerminationHead(obs_dim).to(self.device)
+        self.heads_optimizer = th.optim.Adam(
+            [*self.reward_head.parameters(), *self.termination_head.parameters()], lr=1e-3
+        )
+        if spec is not None:
+            self.reward_source = "env"
+        elif self.reward_fn is not None:
+            self.reward_source = "reward_fn"
+        else:
+            self.reward_source = "closed_form" if self._task is not None and self._task.reward else "learned"
+        self._model_rng = np.random.default_rng(self.seed)
+        self._elite_generator = th.Generator().manual_seed(self.seed or 0)
+
+    @property
+    def termination_source(self) -> str:
+        """Where imagined terminations come from: ``termination_fn``, ``closed_form``, ``learned`` or ``never``."""
+        if self.termination_fn is not None:
+            return "termination_fn"
+        if self._task is not None:
+            return "closed_form"
+        return "learned" if self._seen_termination else "never"
+
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip
+        # One look at each new transition (not a rescan of the buffer): a done that is not a timeout terminates.
+        if not self._seen_termination:
+            self._seen_termination = any(
+                done and not info.get("TimeLimit.truncated", False) for done, info in zip(dones, infos, strict=True)
+            )
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
+    def learn(
+        self: SelfAgent,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfAgent:
+        """The base agent's ``learn``; TensorBoard runs are named after the class unless ``tb_log_name`` is given."""
+        return super().learn(  # type: ignore[misc]
+            total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
+            tb_log_name=tb_log_name or type(self).__name__,
+            reset_num_timesteps=reset_num_timesteps, progress_bar=progress_bar,
+        )  # fmt: skip
+
+    # -- the world model's training ------------------------------------------------------------------------------
+    def _refit_due(self) -> bool:
+        """Whether a refit is due now: past ``model_learning_starts`` and ``model_train_freq`` after the last."""
+        last = self._last_model_train
+        return self.num_timesteps >= self.model_learning_starts and (
+            last is None or self.num_timesteps - last >= self.model_train_freq
+        )
+
+    def _refit(self, max_steps: int | None = None) -> bool:
+        """Refit the world model (and the heads) on replay windows, early-stopped on the newest, held out.
+
+        False where the buffer holds too few windows yet (tried again at the next step); True once a refit ran,
+        even one that diverged (the next waits ``model_train_freq`` steps rather than failing at every step).
+        ``max_steps``: this refit's step cap (None: ``model_gradient_steps``).
+        """
+        try:
+            train, holdout = self.refit_windows(self._model_rng)
+        except ValueError:
+            return False  # too little data yet
+        try:
+            result = self.world_model_trainer.refit(train, max_steps=max_steps, holdout=holdout)
+        except TrainingDivergedError as error:
+            # The trainer restored this refit's best state (its starting one, if nothing was better).
+            self.world_model_failures += 1
+            self.logger.record("world_model/diverged", self.world_model_failures)
+            if self.verbose:
+                print(f"{type(self).__name__}: world-model refit diverged, keeping the state it started from ({error})")
+            return True
+        self.last_refit = result  # from now on the model is used
+        self._train_heads(result.steps)
+        history = [entry for entry in result.history if len(entry) > 2]  # the entries with training metrics
+        for key in sorted({key for entry in history for key in entry} - {"step", "val_mae"}):
+            values = [entry[key] for entry in history if key in entry]
+            self.logger.record(f"world_model/{key}", float(np.mean(values)))  # the mean over the refit
+        self.logger.record("world_model/holdout_mae", result.best_val_mae)
+        self.logger.record("world_model/holdout_mae_before", result.initial_val_mae)
+        self.logger.record("world_model/refit_steps", result.steps)
+        self.logger.record("world_model/refit_seconds", result.wall_clock_s)
+        self.logger.record("world_model/nonfinite_steps", self.world_model_trainer.nonfinite_steps)
+        return True
+
+    def refit_windows(self, rng: np.random.Generator) -> tuple[Windows, Windows]:
+        """A refit's ``(train, holdout)`` windows cut from the replay buffer (:func:`sample_refit_windows`)."""
+        return sample_refit_windows(
+            self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
+            max_holdout=MODEL_MAX_HOLDOUT, rng=rng,
+        )  # fmt: skip
+
+    def _train_heads(self, steps: int) -> None:
+        """The learned reward and termination heads on real transitions, where they are used."""
+        learn_reward, learn_done = self.reward_source == "learned", self.termination_source == "learned"
+        if not (learn_reward or learn_done):
+            return
+        for _ in range(max(1, steps)):
+            # Raw (unnormalized) transitions, as the world model sees them; dones exclude timeouts.
+            batch = self.replay_buffer.sample(256)
+            obs, act, next_obs = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
+            loss = th.zeros((), device=self.device)
+            if learn_reward:
+                loss = loss + F.mse_loss(self.reward_head(obs, act, next_obs), batch.rewards.flatten().float())
+            if learn_done:
+                logits = self.termination_head(next_obs)
+                loss = loss + F.binary_cross_entropy_with_logits(logits, batch.dones.flatten().float())
+            self.heads_optimizer.zero_grad()
+            loss.backward()
+            self.heads_optimizer.step()
+
+    # -- imagined rewards and terminations -----------------------------------------------------------------------
+    def _to_env_action(self, action: th.Tensor) -> th.Tensor:
+        """Actions in [-1, 1] (the buffer's) to the env's units, in torch (``policy.unscale_action``)."""
+        low = th.as_tensor(self.action_space.low, dtype=action.dtype, device=action.device)
+        high = th.as_tensor(self.action_space.high, dtype=action.dtype, device=action.device)
+        return low + 0.5 * (action + 1.0) * (high - low)
+
+    def _imagined_reward(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        if self.reward_source == "learned":
+            return self.reward_head(obs.float(), action.float(), next_obs.float())
+        env_action = self._to_env_action(action)
+        if self.reward_source == "env":
+            return self._physics_spec.reward(obs.double(), env_action.double(), next_obs.double()).float()
+        reward_fn = self.reward_fn if self.reward_source == "reward_fn" else self._task.reward
+        return th.as_tensor(reward_fn(obs, env_action, next_obs), dtype=th.float32)
+
+    def _imagined_done(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        source = self.termination_source
+        if source in ("termination_fn", "closed_form"):
+            function = self.termination_fn if source == "termination_fn" else self._task.termination
+            return th.as_tensor(function(obs, self._to_env_action(action), next_obs), dtype=th.float32)
+        if source == "learned":
+            return (self.termination_head(next_obs.float()) > 0).float()
+        return th.zeros(len(obs), device=obs.device)
