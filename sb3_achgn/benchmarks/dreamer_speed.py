@@ -17,15 +17,13 @@ import statistics
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import pandas as pd
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_achgn.benchmarks.dyna_speed import SAC_KEYWORDS, alternate_rounds, vec_env
+from sb3_achgn.benchmarks.dyna_speed import SAC_KEYWORDS, against_sac_table, alternate_rounds, vec_env
 from sb3_achgn.dreamer import ACHGNDreamer
 from sb3_achgn.envs.registration import resolve_env_id
-from sb3_achgn.utils.tables import markdown_table
 
 
 def bench_dreamer_step_cost(
@@ -95,9 +93,4 @@ def dreamer_markdown(result: dict[str, Any]) -> str:
         f"{s['device']}.",
         "",
     ]
-    cells = [["SAC", "-", f"{result['sac_ms_per_step']:.2f}", "1.00x"]]
-    for name in s["world_models"]:
-        ms, ratio = result["dreamer_ms_per_step"][name], result["ratio_vs_sac"][name]
-        cells.append(["ACHGNDreamer", name, f"{ms:.2f}", f"{ratio:.2f}x"])
-    frame = pd.DataFrame(cells, columns=["agent", "world model", "ms per env step", "ratio vs SAC"])
-    return "\n".join([*lines, markdown_table(frame, align=("left", "left", "right", "right"))])
+    return "\n".join([*lines, against_sac_table(result, "ACHGNDreamer", result["dreamer_ms_per_step"])])

@@ -165,12 +165,16 @@ def step_cost_markdown(result: dict[str, Any]) -> str:
         f"{s['warmup_steps']} warm-up steps; {s['torch_threads']} torch threads, {s['device']}.",
         "",
     ]
+    return "\n".join([*lines, against_sac_table(result, "ACHGNDyna", result["dyna_ms_per_step"])])
+
+
+def against_sac_table(result: dict[str, Any], agent: str, ms_per_step: Mapping[str, float]) -> str:
+    """A row for SAC, then one per world model of ``agent``: ms per environment step and the ratio to SAC's."""
     cells = [["SAC", "-", f"{result['sac_ms_per_step']:.2f}", "1.00x"]]
-    for name in s["world_models"]:
-        ms, ratio = result["dyna_ms_per_step"][name], result["ratio_vs_sac"][name]
-        cells.append(["ACHGNDyna", name, f"{ms:.2f}", f"{ratio:.2f}x"])
+    for name in result["settings"]["world_models"]:
+        cells.append([agent, name, f"{ms_per_step[name]:.2f}", f"{result['ratio_vs_sac'][name]:.2f}x"])
     frame = pd.DataFrame(cells, columns=["agent", "world model", "ms per env step", "ratio vs SAC"])
-    return "\n".join([*lines, markdown_table(frame, align=("left", "left", "right", "right"))])
+    return markdown_table(frame, align=("left", "left", "right", "right"))
 
 
 # -- refit cost ------------------------------------------------------------------------------------------------------

@@ -168,14 +168,6 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
             **kwargs,
         )  # fmt: skip
 
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        if self.verbose:
-            print(
-                f"{type(self).__name__}: world model {self.world_model_name} (ensemble of {self.ensemble_size}); "
-                f"imagined rewards from {self.reward_source}"
-            )
-
     # -- training ------------------------------------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Refit the world model when due, then ``gradient_steps`` behaviour updates (none before the first refit)."""

@@ -100,11 +100,6 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         self.model_env = ModelEnv(
             self.world_model, self._imagined_reward, self._imagined_done, self.clip_sigma, self._elite_generator
         )
-        if self.verbose:
-            print(
-                f"{type(self).__name__}: world model {self.world_model_name} (ensemble of {self.ensemble_size}); "
-                f"imagined rewards from {self.reward_source}"
-            )
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Refit the world model when due, refresh the imagined buffer when due, then the base agent's own update."""

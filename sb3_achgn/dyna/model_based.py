@@ -213,6 +213,11 @@ class WorldModelMixin(DynaArchiveMixin):
             self.reward_source = "closed_form" if self._task is not None and self._task.reward else "learned"
         self._model_rng = np.random.default_rng(self.seed)
         self._elite_generator = th.Generator().manual_seed(self.seed or 0)
+        if self.verbose:
+            print(
+                f"{type(self).__name__}: world model {self.world_model_name} (ensemble of {self.ensemble_size}); "
+                f"imagined rewards from {self.reward_source}"
+            )
 
     @property
     def termination_source(self) -> str:
