@@ -13,7 +13,6 @@ over rounds, in ms per environment step, with each Dreamer's ratio to SAC. A rou
 
 from __future__ import annotations
 
-import statistics
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -21,7 +20,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_achgn.benchmarks.dyna_speed import SAC_KEYWORDS, against_sac_table, alternate_rounds, vec_env
+from sb3_achgn.benchmarks.dyna_speed import SAC_KEYWORDS, against_sac, against_sac_table, alternate_rounds, vec_env
 from sb3_achgn.dreamer import ACHGNDreamer
 from sb3_achgn.envs.registration import resolve_env_id
 
@@ -62,7 +61,7 @@ def bench_dreamer_step_cost(
     for agent in agents.values():
         agent.learn(warmup)
     runs = alternate_rounds(agents, steps, repeats)
-    medians = {name: statistics.median(values) for name, values in runs.items()}
+    sac_ms, dreamer_ms, ratios = against_sac(runs, world_models)
     return {
         "settings": {
             "system": system, "env_id": env_id, "world_models": list(world_models), "steps_per_round": steps,
@@ -72,9 +71,9 @@ def bench_dreamer_step_cost(
             "sac_batch_size": agents["sac"].batch_size, "sac_keywords": sorted(sac_keywords), "seed": seed,
             "device": device, "torch_threads": th.get_num_threads(),
         },
-        "sac_ms_per_step": medians["sac"],
-        "dreamer_ms_per_step": {name: medians[name] for name in world_models},
-        "ratio_vs_sac": {name: medians[name] / medians["sac"] for name in world_models},
+        "sac_ms_per_step": sac_ms,
+        "dreamer_ms_per_step": dreamer_ms,
+        "ratio_vs_sac": ratios,
         "runs": runs,
     }  # fmt: skip
 

@@ -94,6 +94,18 @@ def alternate_rounds(agents: Mapping[str, BaseAlgorithm], steps: int, repeats: i
     return runs
 
 
+def against_sac(
+    runs: Mapping[str, list[float]], world_models: Sequence[str]
+) -> tuple[float, dict[str, float], dict[str, float]]:
+    """SAC's median ms per step, each world model's agent's, and their ratios to SAC's, from alternating rounds."""
+    medians = {name: statistics.median(values) for name, values in runs.items()}
+    return (
+        medians["sac"],
+        {name: medians[name] for name in world_models},
+        {name: medians[name] / medians["sac"] for name in world_models},
+    )
+
+
 def bench_step_cost(
     system: str = "Pendulum-v1",
     world_models: Sequence[str] = ("achgn",),
@@ -131,7 +143,7 @@ def bench_step_cost(
         if dyna.last_refit is None:
             raise RuntimeError(f"ACHGNDyna ({name}) made no world-model refit in {warmup} warm-up steps")
     runs = alternate_rounds(agents, steps, repeats)
-    medians = {name: statistics.median(values) for name, values in runs.items()}
+    sac_ms, dyna_ms, ratios = against_sac(runs, world_models)
     return {
         "settings": {
             "system": system, "env_id": env_id, "world_models": list(world_models), "steps_per_round": steps,
@@ -143,9 +155,9 @@ def bench_step_cost(
             "real_ratio": some.real_ratio, "sac_keywords": sorted(sac_keywords), "seed": seed, "device": device,
             "torch_threads": th.get_num_threads(),
         },
-        "sac_ms_per_step": medians["sac"],
-        "dyna_ms_per_step": {name: medians[name] for name in world_models},
-        "ratio_vs_sac": {name: medians[name] / medians["sac"] for name in world_models},
+        "sac_ms_per_step": sac_ms,
+        "dyna_ms_per_step": dyna_ms,
+        "ratio_vs_sac": ratios,
         "last_refit_steps": {name: dyna.last_refit.steps for name, dyna in dynas.items()},
         "runs": runs,
     }  # fmt: skip
