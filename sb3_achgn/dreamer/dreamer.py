@@ -27,6 +27,7 @@ from torch import nn
 
 from sb3_achgn.dreamer.imagination import imagine, lambda_returns
 from sb3_achgn.dreamer.policy import DreamerPolicy
+from sb3_achgn.dyna.keywords import check_integers
 from sb3_achgn.dyna.model_based import WorldModelMixin
 from sb3_achgn.world_models import WorldModel
 
@@ -259,10 +260,9 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
 
 def _check_learner_keywords(agent: DreamerLearner) -> None:
     """Refuse behaviour-learning keywords that would silently do something else than asked, naming the fix."""
-    for name in ("imagination_horizon", "target_update_interval", "batch_size"):
-        value = getattr(agent, name)
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-            raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
+    check_integers(
+        {name: getattr(agent, name) for name in ("imagination_horizon", "target_update_interval", "batch_size")}, 1
+    )
     if not 0.0 <= agent.return_lambda <= 1.0:
         raise ValueError(f"return_lambda must be in [0, 1] (0: one-step targets), got {agent.return_lambda}")
     if not 0.0 < agent.gamma <= 1.0:

@@ -59,7 +59,8 @@ def check_horizon_schedule(schedule: Any) -> None:
     )
 
 
-def _check_integers(values: dict[str, Any], least: int) -> None:
+def check_integers(values: dict[str, Any], least: int) -> None:
+    """Refuse any of ``values`` (keyword -> value) that is not an integer of at least ``least``."""
     for name, value in values.items():
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
             raise ValueError(f"{name} must be an integer of at least {least}, got {value!r}")
@@ -67,7 +68,7 @@ def _check_integers(values: dict[str, Any], least: int) -> None:
 
 def check_model_keywords(agent: Any) -> None:
     """Refuse a model-based agent's world-model keywords that would silently do something else than asked."""
-    _check_integers(
+    check_integers(
         {
             "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
             "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
@@ -76,7 +77,7 @@ def check_model_keywords(agent: Any) -> None:
         },
         1,
     )  # fmt: skip
-    _check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
+    check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
     if agent.world_model_class is not None and agent.ensemble_size > 1:
@@ -90,7 +91,7 @@ def check_model_keywords(agent: Any) -> None:
 
 def check_dyna_keywords(agent: Any) -> None:
     """Refuse a Dyna agent's imagination keywords that would silently do something else than asked, naming the fix."""
-    _check_integers(
+    check_integers(
         {
             "rollout_freq": agent.rollout_freq, "branches_per_step": agent.branches_per_step,
             "imagined_buffer_steps": agent.imagined_buffer_steps,
