@@ -63,9 +63,9 @@ def load(storage: str, name: str) -> optuna.Study:
 # -- the search space --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("on", "name"),
-    [((), "achgn_unconstrained"), (("poisson",), "achgn_poiss"), (("action_norm",), "achgn_act"),
+    [((), "achgn"), (("poisson",), "achgn_poiss"), (("action_norm",), "achgn_act"),
      (("contrastive",), "achgn_contr"), (("poisson", "action_norm", "contrastive"), "achgn_all"),
-     (("poisson", "contrastive"), "achgn_unconstrained")],
+     (("poisson", "contrastive"), "achgn")],
 )  # fmt: skip
 def test_the_variant_follows_from_the_constraints_switched_on(on: tuple[str, ...], name: str):
     kwargs = {"poisson": False, "k_poisson": 0.02, "action_norm": False, "k_action": 3.0}

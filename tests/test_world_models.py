@@ -269,10 +269,9 @@ def test_action_embedding_can_start_at_zero():
     assert build("achgn").force(inputs[:, :3], inputs[:, 3:] + 1.0).abs().max() > 1e-3
 
 
-def test_achgn_keeps_the_encoder_on_the_flow_and_unconstrained_does_not(windows):
-    assert set(build("achgn").thresholds) == set(build("achgn_star").thresholds) == {"reconstruction", "contrastive"}
-    assert set(build("achgn_unconstrained").thresholds) == {"reconstruction"}
-    model = build("achgn").eval()  # eval: the encoder's mean, no sampling, GECO's state left alone
+
+def test_the_contrastive_constraint_is_the_gap_between_encoded_observations_and_the_flow(windows):
+    model = build("achgn_contr").eval()  # eval: the encoder's mean, no sampling, GECO's state left alone
     obs = th.as_tensor(windows.observations[:6], dtype=th.float32)
     act = th.as_tensor(windows.actions[:6], dtype=th.float32)
     with th.no_grad():
@@ -282,13 +281,3 @@ def test_achgn_keeps_the_encoder_on_the_flow_and_unconstrained_does_not(windows)
         encoded = model.encode(obs[:, 1:].reshape(-1, 1, obs.shape[-1])).reshape(states[:, 1:].shape)
         gap = (encoded - states[:, 1:]).norm(dim=-1).mean()
     assert metrics["constraint_contrastive"] == pytest.approx(float(gap) - 1e-5, rel=1e-5)
-
-
-def test_an_achgn_checkpoint_without_the_contrastive_constraint_loads_as_it_was_trained(tmp_path, windows):
-    model = build("achgn", contrastive=False)
-    WorldModelTrainer(model, gradient_steps=5, batch_size=8, progress_bar=False).fit(windows)
-    loaded = load_world_model(save_world_model(model, tmp_path / "old.pt"), name="achgn")
-    assert set(loaded.thresholds) == {"reconstruction"}
-    obs = th.as_tensor(windows.observations[:4], dtype=th.float32)
-    act = th.as_tensor(windows.actions[:4], dtype=th.float32)
-    th.testing.assert_close(loaded.rollout(obs[:, 0], act), model.eval().rollout(obs[:, 0], act), rtol=0, atol=0)

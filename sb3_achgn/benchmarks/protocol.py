@@ -120,9 +120,8 @@ class SystemData(NamedTuple):
 
 
 def parse_models(text: str) -> list[str]:
-    """``"all"`` (Table 2's six), ``"regularized"`` (AC-HGN without constraints and Table 3's variants) or a
-    comma-separated list."""
-    groups = {"all": list(PAPER_MODELS), "regularized": ["achgn_unconstrained", *REGULARIZED_MODELS]}
+    """``"all"`` (Table 2's six), ``"regularized"`` (achgn and Table 3's variants) or a comma-separated list."""
+    groups = {"all": list(PAPER_MODELS), "regularized": ["achgn", *REGULARIZED_MODELS]}
     names = groups.get(text.strip().lower()) or [name.strip() for name in text.split(",") if name.strip()]
     for name in (name for name in names if name not in WORLD_MODELS):
         valid = ", ".join(WORLD_MODELS)

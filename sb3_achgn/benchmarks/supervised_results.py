@@ -42,7 +42,6 @@ LABELS = {
     "achgn_star": "AC-HGN*",
     "achgn_paper": "AC-HGN (paper form)",
     "achgn_star_paper": "AC-HGN* (paper form)",
-    "achgn_unconstrained": "AC-HGN (no contrastive)",
 }
 LABELS.update({name: "AC-HGN-" + name.split("_")[1].upper() for name in REGULARIZED_MODELS})
 

@@ -33,8 +33,6 @@ K_RECONSTRUCTION = 0.02
 GECO_NU = 0.1
 """GECO's multiplier rate nu (HGN's public code)."""
 ALL_CONSTRAINTS_VARIANT = "achgn_all"
-NO_CONSTRAINTS_VARIANT = "achgn_unconstrained"
-"""AC-HGN with the reconstruction constraint only (``achgn`` itself has the contrastive one on)."""
 
 
 def parse_constraints(text: str) -> tuple[str, ...]:
@@ -111,10 +109,9 @@ class SearchSpace:
 def world_model_entry(kwargs: dict[str, Any], digits: int | None = None) -> tuple[str, dict[str, Any]]:
     """The registry name and the keywords that build the model ``kwargs`` describe (as :meth:`suggest` returns).
 
-    The name follows from which constraints are on: ``achgn_unconstrained`` (none), ``achgn_poiss``,
-    ``achgn_act``, ``achgn_contr`` (one) or ``achgn_all`` (all three), whose presets switch them on; two of three
-    have no registry name: ``achgn_unconstrained`` with both switches written out. Thresholds of constraints that
-    are off are left out.
+    The name follows from which constraints are on: ``achgn`` (none), ``achgn_poiss``, ``achgn_act``,
+    ``achgn_contr`` (one) or ``achgn_all`` (all three), whose presets switch them on; two of three have no
+    registry name: ``achgn`` with both switches written out. Thresholds of constraints that are off are left out.
 
     :param digits: round the values to this many significant digits (None: as they are).
     """
@@ -123,16 +120,18 @@ def world_model_entry(kwargs: dict[str, Any], digits: int | None = None) -> tupl
         return float(f"{value:.{digits}g}") if digits else value
 
     on = [name for name, constraint in CONSTRAINTS.items() if kwargs.get(constraint.switch)]
-    if len(on) == 1:
+    if not on:
+        name = "achgn"
+    elif len(on) == 1:
         name = CONSTRAINTS[on[0]].variant
     elif len(on) == len(CONSTRAINTS):
         name = ALL_CONSTRAINTS_VARIANT
     else:
-        name = NO_CONSTRAINTS_VARIANT
+        name = "achgn"
     entry: dict[str, Any] = {}
     for constraint_name in on:
         constraint = CONSTRAINTS[constraint_name]
-        if name == NO_CONSTRAINTS_VARIANT:
+        if name == "achgn":
             entry[constraint.switch] = True
         entry[constraint.threshold] = rounded(kwargs[constraint.threshold])
     if "k_reconstruction" in kwargs:

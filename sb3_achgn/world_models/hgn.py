@@ -3,10 +3,8 @@
 One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names its configurations:
 
 ==============  ==================================================================================
-``achgn``       an action force on the momenta (the paper's model; see ``action_embedding``), with the contrastive
-                constraint on (the encoder kept consistent with the latent flow; it measured best)
+``achgn``       an action force on the momenta (the paper's model; see ``action_embedding``)
 ``achgn_star``  the same with a learned time step dt = softplus(free parameter) > 0
-``achgn_unconstrained``: ``achgn`` without the contrastive constraint (reconstruction only)
 ``hgn``         no action input at all (cannot account for external forces)
 ``inp_hgn``     no A_zeta; the Hamiltonian sees the action, H(q, p, a)
 ``achgn_paper`` / ``achgn_star_paper``: AC-HGN and AC-HGN* in the paper's own form, A_zeta(x_t, a_t) as in eq. 3
@@ -315,12 +313,8 @@ class HamiltonianGenerativeNetwork(WorldModel):
         return loss, metrics
 
 
-# AC-HGN and AC-HGN* keep the encoder consistent with the latent flow (the contrastive constraint): on whole-range
-# data it lowers the 32-step MAE from 0.114 to 0.073 on the pendulum and from 0.082 to 0.038 on cartpole
-# (docs/world_models.md, "The contrastive constraint by default"). achgn_unconstrained is the same without it.
-register_world_model("achgn", HamiltonianGenerativeNetwork, contrastive=True)
-register_world_model("achgn_star", HamiltonianGenerativeNetwork, learn_dt=True, contrastive=True)
-register_world_model("achgn_unconstrained", HamiltonianGenerativeNetwork)
+register_world_model("achgn", HamiltonianGenerativeNetwork)
+register_world_model("achgn_star", HamiltonianGenerativeNetwork, learn_dt=True)
 register_world_model("hgn", HamiltonianGenerativeNetwork, action_mode="none")
 register_world_model("inp_hgn", HamiltonianGenerativeNetwork, action_mode="hamiltonian")
 # The paper's eq. 3 as written, decoded absolutely: the rows that reproduce its Table 2.
