@@ -269,7 +269,6 @@ def test_action_embedding_can_start_at_zero():
     assert build("achgn").force(inputs[:, :3], inputs[:, 3:] + 1.0).abs().max() > 1e-3
 
 
-
 def test_the_contrastive_constraint_is_the_gap_between_encoded_observations_and_the_flow(windows):
     model = build("achgn_contr").eval()  # eval: the encoder's mean, no sampling, GECO's state left alone
     obs = th.as_tensor(windows.observations[:6], dtype=th.float32)
