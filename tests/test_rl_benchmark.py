@@ -341,6 +341,7 @@ def test_crossq_and_tqc_runs_build_their_agent(algo, dyna, tmp_path):
     assert summary["timesteps"] == 200
     assert (summary["world_model_failures"] == 0) is dyna  # only a Dyna agent has a world model
     assert (summary["world_model_replay_mae"] is not None) is dyna
+    assert summary["nonfinite_updates"] is None  # only the Dreamer skips non-finite behaviour updates
 
 
 def test_dreamer_specs_and_runs(tmp_path):
@@ -360,6 +361,7 @@ def test_dreamer_specs_and_runs(tmp_path):
     assert summary["preset"]["sac_kwargs"] == {"policy_kwargs": {"net_arch": [32, 32]}}
     assert summary["preset"]["dreamer_kwargs"]["imagination_horizon"] == 2
     assert summary["world_model_failures"] == 0 and summary["world_model_replay_mae"] is not None
+    assert summary["nonfinite_updates"] == 0
     path = rl.run_path(tmp_path, "pendulum", "dreamer:dnn", 0)
     rl.check_finished_run(path, preset, "pendulum")  # the same settings resume
     with pytest.raises(ValueError, match="dreamer_kwargs"):

@@ -121,6 +121,7 @@ def run_one(
         "ms_per_step": 1000.0 * train_seconds / timesteps, "torch_threads": torch_threads,
         "preset": {k: getattr(preset, k) for k in RUN_SETTINGS},
         "world_model_failures": getattr(model, "world_model_failures", None),
+        "nonfinite_updates": getattr(model, "nonfinite_updates", None),  # the Dreamer's skipped behaviour updates
         "world_model_replay_mae": model_error,
     }  # fmt: skip
     temporary = path.with_suffix(".json.tmp")
