@@ -279,4 +279,4 @@ def test_the_contrastive_constraint_is_the_gap_between_encoded_observations_and_
         # every later observation encoded on its own: (B, T, obs_dim) -> (B * T, 1, obs_dim) -> (B, T, 2n)
         encoded = model.encode(obs[:, 1:].reshape(-1, 1, obs.shape[-1])).reshape(states[:, 1:].shape)
         gap = (encoded - states[:, 1:]).norm(dim=-1).mean()
-    assert metrics["constraint_contrastive"] == pytest.approx(float(gap) - 1e-5, rel=1e-5)
+    assert metrics["constraint_contrastive"] == pytest.approx(float(gap) - model.thresholds["contrastive"], rel=1e-5)
