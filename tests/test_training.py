@@ -134,10 +134,10 @@ def test_refit_sets_the_normalization_once_unless_asked(windows):
 def test_refit_holds_out_windows_within_bounds(windows):
     trainer = WorldModelTrainer(build(), batch_size=8, progress_bar=False)
     assert trainer.refit(windows, max_steps=1, holdout_fraction=0.5, max_holdout=7).n_holdout == 7
-    tiny = Windows(*(array[:3] for array in windows))
+    tiny = windows.take(slice(3))
     assert trainer.refit(tiny, max_steps=1).n_holdout == 2  # at least two, for a confidence interval
     with pytest.raises(ValueError, match="2 held-out"):
-        trainer.refit(Windows(*(array[:2] for array in windows)), max_steps=1)
+        trainer.refit(windows.take(slice(2)), max_steps=1)
 
 
 def test_refit_of_an_ensemble_bootstraps_and_chooses_elites_on_the_held_out_windows(windows, val):

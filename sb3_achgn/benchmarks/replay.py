@@ -333,7 +333,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for env, (dataset, info) in data.items():
         train, test = dataset.split(args.test_fraction, args.seed)
         # Copies: overlapping windows are read-only views of the episodes, which torch warns about
-        train_windows = Windows(*(np.array(array) for array in train.windows(args.window_steps, args.window_stride)))
+        train_windows = train.windows(args.window_steps, args.window_stride).copy()
         test_windows = test.test_windows(steps=TEST_STEPS)
         datasets[env] = {**info, "n_train": train.n_trajectories, "n_test": test.n_trajectories}
         datasets[env] |= {"length": dataset.length, "system": dataset.system, "dt": dataset.dt}

@@ -1,4 +1,4 @@
-"""Batched trajectory generation for the seven systems, datasets and training/test windows."""
+"""Batched trajectory generation for the seven systems, rendered frames, datasets and training/test windows."""
 
 from sb3_achgn.data.dataset import (
     GENERATOR_VERSION,
@@ -18,20 +18,26 @@ from sb3_achgn.data.generate import (
     system_energy,
     uniform_actions,
 )
+from sb3_achgn.data.render import FRAME_SIZE, FrameRenderer, default_extent, render_frames, world_to_pixel
 
 __all__ = [
     "CART_RANGE",
+    "FRAME_SIZE",
     "GENERATOR_VERSION",
     "INITIAL_STATE_DISTRIBUTIONS",
     "TEST_WINDOW_STEPS",
     "DatasetFileError",
+    "FrameRenderer",
     "InitialStates",
     "TrajectoryDataset",
     "Windows",
+    "default_extent",
     "generate_trajectories",
     "generate_with_env_loop",
+    "render_frames",
     "reset_states",
     "sample_initial_states",
     "system_energy",
     "uniform_actions",
+    "world_to_pixel",
 ]

@@ -1,8 +1,9 @@
 """Trajectory datasets of the seven systems: arrays, .npz files with metadata, and windows.
 
 Shapes: N trajectories of L steps have observations ``(N, L + 1, obs_dim)`` (the first is the reset
-observation), actions ``(N, L, act_dim)`` and rewards ``(N, L)``. A window of T steps is a slice of one
-trajectory with T + 1 observations and the T actions and rewards between them.
+observation), actions ``(N, L, act_dim)`` and rewards ``(N, L)``, and optionally rendered frames
+``(N, L + 1, H, W, 3)`` uint8, one per observation. A window of T steps is a slice of one trajectory with T + 1
+observations (and frames) and the T actions and rewards between them.
 """
 
 from __future__ import annotations
@@ -23,14 +24,23 @@ TEST_WINDOW_STEPS = 32
 
 
 class Windows(NamedTuple):
-    """A batch of windows of T steps, cut from trajectories."""
+    """A batch of windows of T steps, cut from trajectories; ``frames`` where the dataset has rendered frames."""
 
     observations: np.ndarray  # (W, T + 1, obs_dim)
     actions: np.ndarray  # (W, T, act_dim)
     rewards: np.ndarray  # (W, T)
+    frames: np.ndarray | None = None  # (W, T + 1, H, W, 3) uint8, frames[:, t] the rendering of observations[:, t]
 
     def __len__(self) -> int:
         return self.observations.shape[0]
+
+    def take(self, indices: np.ndarray | slice) -> Windows:
+        """The windows at ``indices`` (an index array, a boolean mask or a slice), every field alike."""
+        return Windows(*(None if array is None else array[indices] for array in self))
+
+    def copy(self) -> Windows:
+        """Windows with arrays of their own (windows cut with overlap are read-only views of the trajectories)."""
+        return Windows(*(None if array is None else np.array(array) for array in self))
 
 
 class DatasetFileError(ValueError):
@@ -49,6 +59,8 @@ class TrajectoryDataset:
     :param seed: seed the trajectories were generated with, or None if unknown.
     :param actions_source: ``"uniform"`` (i.i.d. uniform in [-1, 1], held for one step) or ``"given"``.
     :param generator_version: :data:`GENERATOR_VERSION` of the code that generated them.
+    :param frames: ``(N, L + 1, H, W, 3)`` uint8 rendered frames, one per observation
+        (``generate_trajectories(..., render=size)``), or None.
     """
 
     observations: np.ndarray
@@ -59,6 +71,7 @@ class TrajectoryDataset:
     seed: int | None = None
     actions_source: str = "uniform"
     generator_version: int = field(default=GENERATOR_VERSION)
+    frames: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n, steps_plus_one, _ = self.observations.shape
@@ -69,6 +82,17 @@ class TrajectoryDataset:
             )
         if self.rewards.shape != (n, steps_plus_one - 1):
             raise ValueError(f"rewards of shape {self.rewards.shape}, expected {(n, steps_plus_one - 1)}")
+        if self.frames is not None:
+            frames = self.frames
+            if not isinstance(frames, np.ndarray) or frames.dtype != np.uint8:
+                raise ValueError(
+                    f"frames must be a uint8 array (RGB in 0..255), got {getattr(frames, 'dtype', type(frames))}"
+                )
+            if frames.ndim != 5 or frames.shape[:2] != (n, steps_plus_one) or frames.shape[-1] != 3:
+                raise ValueError(
+                    f"frames of shape {frames.shape} do not fit observations of shape {self.observations.shape}: "
+                    f"expected (N, L + 1, H, W, 3) = ({n}, {steps_plus_one}, H, W, 3), one RGB frame per observation"
+                )
 
     @property
     def n_trajectories(self) -> int:
@@ -90,9 +114,11 @@ class TrajectoryDataset:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write an uncompressed .npz (fast to load) with the arrays and a JSON metadata entry."""
+        """Write an uncompressed .npz (fast to load) with the arrays (``frames`` too, if any) and a JSON metadata
+        entry."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        frames = {} if self.frames is None else {"frames": self.frames}
         with path.open("wb") as file:
             np.savez(
                 file,
@@ -100,6 +126,7 @@ class TrajectoryDataset:
                 actions=self.actions,
                 rewards=self.rewards,
                 metadata=np.array(json.dumps(self.metadata)),
+                **frames,
             )
         return path
 
@@ -109,6 +136,8 @@ class TrajectoryDataset:
         try:
             with np.load(path, allow_pickle=False) as archive:
                 arrays = {key: archive[key] for key in ("observations", "actions", "rewards", "metadata")}
+                if "frames" in archive:  # optional: datasets generated without rendering have none
+                    arrays["frames"] = archive["frames"]
         except KeyError as error:
             raise DatasetFileError(f"{path} is not a sb3_achgn trajectory dataset: missing {error}") from error
         metadata = json.loads(str(arrays.pop("metadata")))
@@ -130,9 +159,10 @@ class TrajectoryDataset:
         return self.subset(np.sort(order[n_test:])), self.subset(np.sort(order[:n_test]))
 
     def subset(self, indices: np.ndarray) -> TrajectoryDataset:
-        """The trajectories at ``indices``, with the same metadata."""
+        """The trajectories at ``indices``, with the same metadata (and their frames, if any)."""
+        frames = None if self.frames is None else self.frames[indices]
         return TrajectoryDataset(
-            self.observations[indices], self.actions[indices], self.rewards[indices], **self.metadata
+            self.observations[indices], self.actions[indices], self.rewards[indices], **self.metadata, frames=frames
         )
 
     def windows(self, steps: int, stride: int | None = None) -> Windows:
@@ -149,7 +179,8 @@ class TrajectoryDataset:
             view = np.moveaxis(view, -1, 2)
             return view.reshape(-1, *view.shape[2:])
 
-        return Windows(cut(self.observations, steps + 1), cut(self.actions, steps), cut(self.rewards, steps))
+        frames = None if self.frames is None else cut(self.frames, steps + 1)
+        return Windows(cut(self.observations, steps + 1), cut(self.actions, steps), cut(self.rewards, steps), frames)
 
     def sample_windows(self, n: int, steps: int, rng: np.random.Generator) -> Windows:
         """``n`` windows of ``steps`` steps at uniformly random trajectories and start times."""
@@ -160,8 +191,9 @@ class TrajectoryDataset:
         # (n, 1) + (steps + 1,) -> (n, steps + 1) time indices into each chosen trajectory
         time = start[:, None] + np.arange(steps + 1)
         rows = trajectory[:, None]
+        frames = None if self.frames is None else self.frames[rows, time]
         return Windows(
-            self.observations[rows, time], self.actions[rows, time[:, :-1]], self.rewards[rows, time[:, :-1]]
+            self.observations[rows, time], self.actions[rows, time[:, :-1]], self.rewards[rows, time[:, :-1]], frames
         )
 
     def test_windows(self, n: int | None = None, steps: int = TEST_WINDOW_STEPS, seed: int = 0) -> Windows:
@@ -170,4 +202,4 @@ class TrajectoryDataset:
         if n is None or n >= len(windows):
             return windows
         chosen = np.sort(np.random.default_rng(seed).choice(len(windows), size=n, replace=False))
-        return Windows(*(array[chosen] for array in windows))
+        return windows.take(chosen)

@@ -163,6 +163,8 @@ def generate_trajectories(
     chunk_size: int = 128,
     progress: bool = False,
     initial_states: InitialStates | str | None = None,
+    render: int | None = None,
+    render_extent: float | None = None,
 ) -> TrajectoryDataset:
     """Simulate ``n_trajectories`` trajectories of ``length`` steps with ``mujoco.rollout``.
 
@@ -178,10 +180,19 @@ def generate_trajectories(
         e.g. ``sample_initial_states(system, N, seed)``, or the name of one of :data:`INITIAL_STATE_DISTRIBUTIONS`
         (drawn by :func:`sample_initial_states` with ``seed``; ``"paper"`` is the same as None). The dataset's
         metadata does not record them: keep the arguments that drew them to reproduce it.
+    :param render: also render every state, the initial one included, into ``dataset.frames``
+        ``(N, L + 1, render, render, 3)`` uint8 frames of this size (:class:`~sb3_achgn.data.FrameRenderer`: about
+        0.5 to 2 ms a frame on the CPU, so rendering, not simulation, sets the pace). The states are the same.
+    :param render_extent: half-height of the rendered view in m (default :func:`~sb3_achgn.data.default_extent`).
     """
     spec = get_physics_spec(system)
     if n_trajectories < 1 or length < 1:
         raise ValueError(f"n_trajectories and length must be positive, got {n_trajectories} and {length}")
+    if render is not None:
+        # render.py takes CART_RANGE from here, so it is imported when needed; the view is checked before simulating.
+        from sb3_achgn.data.render import checked_view, render_frames
+
+        checked_view(spec.name, render, render_extent)
     given = actions is not None
     actions = _checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
     env = ControlSystemEnv(spec.name)
@@ -218,7 +229,14 @@ def generate_trajectories(
                 state[..., qpos_start:qvel_start], state[..., qvel_start : qvel_start + model.nv]
             )
     rewards = spec.reward(observations[:, :-1], actions, observations[:, 1:])
-    return TrajectoryDataset(observations, actions, rewards, spec.name, spec.dt, seed, "given" if given else "uniform")
+    frames = None
+    if render is not None:
+        # Drawn from the stored observations' coordinates (angles through arctan2, the same poses as the simulated
+        # qpos to rounding), so re-rendering a dataset's observations reproduces its frames bit for bit.
+        q, _ = spec.obs_to_generalized(observations)  # (N, L + 1, nq)
+        frames = render_frames(spec.name, q, render, render_extent, progress)
+    source = "given" if given else "uniform"
+    return TrajectoryDataset(observations, actions, rewards, spec.name, spec.dt, seed, source, frames=frames)
 
 
 def generate_with_env_loop(

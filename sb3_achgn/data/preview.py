@@ -1,8 +1,9 @@
 """``python -m sb3_achgn.data``: generate a dataset for each system, summarise it and draw it.
 
 For every system: N trajectories of L steps with uniform random actions (:func:`generate_trajectories`),
-saved as ``<system>.npz``; one summary line; and ``<system>.png``, a rendered frame of the first
-trajectory's last state beside a plot of its generalized coordinates and rewards.
+saved as ``<system>.npz`` (with every state's rendered frame, ``frames``, under ``--render SIZE``); one summary
+line; and ``<system>.png``, a rendered frame of the first trajectory's last state beside a plot of its generalized
+coordinates and rewards.
 """
 
 from __future__ import annotations
@@ -62,6 +63,10 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--threads", type=int, default=None, help="MuJoCo rollout threads (default: all CPUs)")
     parser.add_argument("--output", type=Path, default=None, help="folder to write to (default: runs/data-<time>)")
     parser.add_argument("--no-pictures", action="store_true", help="skip the rendered pictures")
+    parser.add_argument(
+        "--render", type=int, default=None, metavar="SIZE",
+        help="also render every state into SIZE x SIZE RGB frames, saved in the .npz as 'frames' (e.g. 64)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     systems = parse_systems(args.systems)
     output = args.output or default_output("data")
@@ -72,7 +77,9 @@ def main(argv: list[str] | None = None) -> Path:
         table.add_column(column, justify="left" if column == "system" else "right")
     for name in tqdm(systems, desc="systems", disable=not show_progress()):
         start = time.perf_counter()
-        dataset = generate_trajectories(name, args.n_trajectories, args.length, args.seed, n_threads=args.threads)
+        dataset = generate_trajectories(
+            name, args.n_trajectories, args.length, args.seed, n_threads=args.threads, render=args.render
+        )
         rate = dataset.n_trajectories * dataset.length / (time.perf_counter() - start)
         dataset.save(output / f"{name}.npz")
         spec = get_physics_spec(name)

@@ -277,7 +277,7 @@ class WorldModelTrainer:
         n_holdout = min(most, max(2, round(fraction * len(windows))))
         order = self._rng.permutation(len(windows))
         held, kept = np.sort(order[:n_holdout]), np.sort(order[n_holdout:])
-        return Windows(*(array[kept] for array in windows)), Windows(*(array[held] for array in windows))
+        return windows.take(kept), windows.take(held)
 
     def _batch(self, observations: th.Tensor, actions: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, ...]:
         if isinstance(self.model, WorldModelEnsemble):
