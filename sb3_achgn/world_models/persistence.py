@@ -13,6 +13,7 @@ import torch as th
 
 from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.ensemble import WorldModelEnsemble
+from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model
 from sb3_achgn.world_models.registry import make_world_model
 
 FORMAT = "sb3_achgn.world_model"
@@ -46,6 +47,10 @@ def build_from_config(config: dict[str, Any]) -> WorldModel:
     """An untrained model (or ensemble) as ``config`` (a model's :attr:`~WorldModel.config`) describes it."""
     if config["name"] == WorldModelEnsemble.name:
         return WorldModelEnsemble.from_config(config)
+    if config["name"] in PIXEL_WORLD_MODELS:
+        return make_pixel_world_model(
+            config["name"], system=config["system"], act_dim=config["act_dim"], dt=config["dt"], **config["kwargs"]
+        )
     if config["system"] is not None:
         return make_world_model(config["name"], system=config["system"], **config["kwargs"])
     return make_world_model(

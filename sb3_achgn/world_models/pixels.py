@@ -1,0 +1,350 @@
+"""World models of rendered frames: AC-HGN, HGN and a DNN baseline with one convolutional encoder and decoder.
+
+The paper's case for AC-HGN over a Lagrangian network is that it needs no domain knowledge and no particular input
+modality; HGN (Toth et al., ICLR 2020) learns its Hamiltonian from pixels. These models honour the
+:class:`~sb3_achgn.world_models.WorldModel` contract with *flattened frames* as observations: an observation is one
+RGB frame of ``frame_size x frame_size`` pixels in [0, 1], row-major (height, width, channel) and flattened, so
+``obs_dim = frame_size ** 2 * 3`` (:func:`frames_to_observations` turns the uint8 frames of a dataset into them).
+One frame shows where the links are, not how fast they move, so the encoder sees ``n_encoder_frames`` (k, 3 by
+default) stacked frames, and windows are read as in HGN:
+
+- ``rollout(observations (B, >= k, obs_dim), actions (B, T, act_dim)) -> (B, T + 1, obs_dim)``, aligned with a
+  window of T steps: entries 0..k-2 are the seed frames as given, entry k-1 the decoded latent state of the seed,
+  entries k..T predicted open loop from the actions k-1..T-1 (the first k-1 actions happened within the seed).
+- ``loss_tensors`` on windows ``(B, T + 1, obs_dim)`` (T >= k): the same unroll from the first k frames.
+
+Decoding is absolute: the delta decoding of the state models (x_0 + d(s_t) - d(s_0)) would superimpose two
+pictures of the chain. The three registered names (:data:`PIXEL_WORLD_MODELS`):
+
+===============  ==============================================================================================
+``pixel_achgn``  s = (q, p) in R^{2n}; q' = q + dt dH/dp, p' = p - dt dH/dq + A(s, a) - A(s, 0); frames decoded
+                 from q alone (HGN's decoder), so p must carry the velocity
+``pixel_hgn``    the same without the action force (no input for the agent's push)
+``pixel_dnn``    the same encoder and decoder, latent step s' = s + MLP(s, a), frames decoded from all of s
+===============  ==============================================================================================
+
+All three are variational auto-encoders trained with GECO (:class:`~sb3_achgn.world_models.GECO`): minimise the KL
+of the encoder subject to the per-pixel mean squared error of the unrolled frames staying below ``k_reconstruction``
+(as a relative constraint, ``mse / k_reconstruction - 1``, so that the multiplier moves at the pace GECO intends).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch as th
+from torch import nn
+
+from sb3_achgn.data.dataset import Windows
+from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
+from sb3_achgn.world_models.base import WorldModel
+from sb3_achgn.world_models.geco import GECO
+from sb3_achgn.world_models.hamiltonian import HamiltonianMLP
+from sb3_achgn.world_models.integrators import INTEGRATORS
+from sb3_achgn.world_models.networks import mlp
+from sb3_achgn.world_models.registry import UnknownWorldModelError
+
+CHANNELS = 3
+"""RGB frames."""
+
+DYNAMICS = ("hamiltonian", "mlp")
+
+
+def frames_to_observations(frames: np.ndarray | th.Tensor) -> np.ndarray | th.Tensor:
+    """uint8 frames ``(..., S, S, 3)`` -> float32 observations ``(..., S * S * 3)`` in [0, 1]."""
+    if frames.shape[-1] != CHANNELS or frames.shape[-2] != frames.shape[-3]:
+        raise ValueError(f"frames must be square RGB (..., S, S, 3), got shape {tuple(frames.shape)}")
+    flat = frames.reshape(*frames.shape[:-3], -1)
+    if isinstance(flat, th.Tensor):
+        return flat.float() / 255.0
+    return flat.astype(np.float32) / np.float32(255.0)
+
+
+def pixel_windows(windows: Windows) -> Windows:
+    """The same windows with the flattened frames in [0, 1] as observations: what the pixel models train on."""
+    if windows.frames is None:
+        raise ValueError(
+            "these windows carry no frames: generate the dataset with generate_trajectories(..., render=SIZE)"
+        )
+    return Windows(frames_to_observations(windows.frames), windows.actions, windows.rewards, windows.frames)
+
+
+def observations_to_frames(observations: np.ndarray, frame_size: int) -> np.ndarray:
+    """Observations ``(..., S * S * 3)`` -> uint8 frames ``(..., S, S, 3)`` (clipped to [0, 1] first)."""
+    frames = np.clip(np.asarray(observations), 0.0, 1.0).reshape(*observations.shape[:-1], frame_size, frame_size, 3)
+    return np.round(frames * 255.0).astype(np.uint8)
+
+
+def _conv_widths(frame_size: int, width: int) -> list[int]:
+    """Channels of the stride-2 convolutions that take ``frame_size`` down to 4 x 4 pixels."""
+    if frame_size < 8 or frame_size & (frame_size - 1):
+        raise ValueError(f"frame_size must be a power of two and at least 8 (32 or 64), got {frame_size}")
+    layers = int(math.log2(frame_size // 4))
+    return [min(width * 2**i, 2 * width) for i in range(layers)]
+
+
+class ConvEncoder(nn.Module):
+    """k stacked frames ``(B, k, S * S * 3)`` -> ``(B, out_dim)``: stride-2 4x4 convolutions to 4 x 4, then an MLP."""
+
+    def __init__(self, frame_size: int, n_frames: int, out_dim: int, width: int, hidden_size: int) -> None:
+        super().__init__()
+        self.frame_size, self.n_frames = frame_size, n_frames
+        layers: list[nn.Module] = []
+        channels = n_frames * CHANNELS
+        for out_channels in _conv_widths(frame_size, width):
+            layers += [nn.Conv2d(channels, out_channels, 4, stride=2, padding=1), nn.SiLU()]
+            channels = out_channels
+        self.convolutions = nn.Sequential(*layers)
+        self.head = mlp(channels * 16, out_dim, (hidden_size,), "silu")
+
+    def forward(self, frames: th.Tensor) -> th.Tensor:
+        size = self.frame_size
+        # (B, k, S * S * 3) -> (B, k, S, S, 3) -> (B, k, 3, S, S) -> (B, 3k, S, S)
+        images = frames.reshape(-1, self.n_frames, size, size, CHANNELS).permute(0, 1, 4, 2, 3).flatten(1, 2)
+        return self.head(self.convolutions(images).flatten(1))
+
+
+class ConvDecoder(nn.Module):
+    """``(B, in_dim)`` -> one frame ``(B, S * S * 3)``: an MLP to 4 x 4 maps, then transposed convolutions.
+
+    The output is linear, not squashed: the links cover a few percent of a frame, and a sigmoid decoder learns the
+    black background first and saturates there, where its gradient vanishes (measured: every pixel model then
+    predicted black frames throughout 1500 steps on the pendulum). :meth:`PixelWorldModel.decode` clips to [0, 1].
+    """
+
+    def __init__(self, frame_size: int, in_dim: int, width: int, hidden_size: int) -> None:
+        super().__init__()
+        self.frame_size = frame_size
+        widths = _conv_widths(frame_size, width)[::-1]  # (.., 2w, w): mirrors the encoder
+        self.start_channels = widths[0]
+        self.head = nn.Sequential(mlp(in_dim, widths[0] * 16, (hidden_size,), "silu"), nn.SiLU())
+        layers: list[nn.Module] = []
+        for channels, out_channels in zip(widths, [*widths[1:], CHANNELS], strict=True):
+            layers += [nn.ConvTranspose2d(channels, out_channels, 4, stride=2, padding=1), nn.SiLU()]
+        self.deconvolutions = nn.Sequential(*layers[:-1])  # no activation on the output
+
+    def forward(self, latent: th.Tensor) -> th.Tensor:
+        # (B, in_dim) -> (B, C, 4, 4) -> (B, 3, S, S) -> (B, S, S, 3) -> (B, S * S * 3)
+        maps = self.head(latent).unflatten(-1, (self.start_channels, 4, 4))
+        return self.deconvolutions(maps).permute(0, 2, 3, 1).flatten(1)
+
+
+class PixelWorldModel(WorldModel):
+    """A world model of rendered frames (see the module docstring for the three configurations and the shapes).
+
+    :param obs_dim: ignored, since the observations are frames: ``obs_dim`` is ``frame_size ** 2 * 3``. It is in
+        the signature so that the model is built like every other (``make_pixel_world_model(name, system=...)``).
+    :param act_dim: action size.
+    :param dt: environment time step in seconds.
+    :param physics_spec: the system's spec (recorded in the config), or None.
+    :param frame_size: S, the frames' width and height in pixels (a power of two: 32 or 64).
+    :param n_encoder_frames: stacked frames the encoder sees (k >= 2 shows velocities).
+    :param latent_dim: n; the latent state has 2n numbers for every model.
+    :param dynamics: ``"hamiltonian"`` (AC-HGN, HGN) or ``"mlp"`` (the DNN baseline).
+    :param action_mode: ``"embedding"`` (AC-HGN's zero-force action force on the momenta) or ``"none"`` (HGN);
+        the MLP dynamics always see the action.
+    :param conv_width: channels of the first convolution (doubled once, as the frames shrink).
+    :param hidden_size: width of the encoder's and decoder's fully connected layer.
+    :param hamiltonian_sizes: hidden widths of H (and of the DNN's latent MLP).
+    :param time_scale: the latent clock runs ``time_scale`` times faster than the environment's.
+    :param integrator: ``"euler"`` (the paper's) or ``"leapfrog"``.
+    :param k_reconstruction: GECO's threshold on the per-pixel mean squared error of the unrolled frames (the
+        constraint is ``mse / k_reconstruction - 1 <= 0``).
+    :param geco_kwargs: keyword arguments of :class:`GECO`.
+    """
+
+    name = "pixel_achgn"
+    default_learning_rate = 1e-3
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        dt: float,
+        physics_spec: PhysicsSpec | None = None,
+        frame_size: int = 64,
+        n_encoder_frames: int = 3,
+        latent_dim: int = 4,
+        dynamics: str = "hamiltonian",
+        action_mode: str = "embedding",
+        conv_width: int = 32,
+        hidden_size: int = 256,
+        hamiltonian_sizes: tuple[int, ...] = (128, 128),
+        time_scale: float = 1.0,
+        integrator: str = "euler",
+        k_reconstruction: float = 2e-4,
+        geco_kwargs: dict[str, float] | None = None,
+    ) -> None:
+        del obs_dim  # the frames decide it
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics must be one of {', '.join(DYNAMICS)}, got {dynamics!r}")
+        if action_mode not in ("embedding", "none"):
+            raise ValueError(f"action_mode must be 'embedding' or 'none', got {action_mode!r}")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
+        if n_encoder_frames < 1:
+            raise ValueError(f"n_encoder_frames must be at least 1, got {n_encoder_frames}")
+        _conv_widths(frame_size, conv_width)  # checks frame_size
+        super().__init__(frame_size**2 * CHANNELS, act_dim, dt, physics_spec, n_encoder_frames)
+        self._record_config(
+            frame_size=frame_size, n_encoder_frames=n_encoder_frames, latent_dim=latent_dim, dynamics=dynamics,
+            action_mode=action_mode, conv_width=conv_width, hidden_size=hidden_size,
+            hamiltonian_sizes=hamiltonian_sizes, time_scale=time_scale, integrator=integrator,
+            k_reconstruction=k_reconstruction, geco_kwargs=geco_kwargs,
+        )  # fmt: skip
+        self.frame_size, self.latent_dim, self.dynamics = frame_size, latent_dim, dynamics
+        self.action_mode, self.time_scale, self.integrator = action_mode, time_scale, integrator
+        self.k_reconstruction = k_reconstruction
+        n = latent_dim
+        self.encoder = ConvEncoder(frame_size, n_encoder_frames, 2 * (2 * n), conv_width, hidden_size)
+        decoded_from = n if dynamics == "hamiltonian" else 2 * n
+        self.decoder = ConvDecoder(frame_size, decoded_from, conv_width, hidden_size)
+        sizes = tuple(hamiltonian_sizes)
+        self.hamiltonian_net: HamiltonianMLP | None = None
+        self.action_net: nn.Sequential | None = None
+        self.latent_net: nn.Sequential | None = None
+        if dynamics == "hamiltonian":
+            self.hamiltonian_net = HamiltonianMLP(2 * n, sizes, "softplus")
+            if action_mode == "embedding":
+                self.action_net = mlp(2 * n + act_dim, n, sizes, "silu")
+        else:
+            self.latent_net = mlp(2 * n + act_dim, 2 * n, sizes, "silu")
+        self.geco = GECO(("reconstruction",), **(geco_kwargs or {}))
+
+    # -- normalization: the frames are already in [0, 1] -----------------------------------------------------------
+    @th.no_grad()
+    def set_normalization(self, observations: th.Tensor, actions: th.Tensor, min_std: float = 1e-3) -> None:
+        """Action statistics from ``actions (N, act_dim)``; the frames keep mean 0 and scale 1 (they lie in [0, 1])."""
+        observations = th.as_tensor(observations)
+        actions = th.as_tensor(actions, dtype=self.act_mean.dtype).reshape(-1, self.act_dim)
+        if not (th.isfinite(observations).all() and th.isfinite(actions).all()):
+            raise ValueError("normalization data contain NaN or inf")
+        self.act_mean.copy_(actions.mean(0))
+        self.act_std.copy_(actions.std(0).clamp_min(min_std))
+
+    # -- pieces --------------------------------------------------------------------------------------------------
+    def _encoder_stats(self, frames: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        mean, log_var = self.encoder(frames).chunk(2, -1)
+        return mean, log_var.clamp(-10.0, 5.0)
+
+    def hamiltonian(self, latent: th.Tensor) -> th.Tensor:
+        """The learned H ``(B,)`` at latent states ``(B, 2n)`` (Hamiltonian dynamics only)."""
+        if self.hamiltonian_net is None:
+            raise AttributeError("pixel_dnn has no Hamiltonian; its latent step is an MLP")
+        return self.hamiltonian_net(latent)
+
+    def force(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor | None:
+        """AC-HGN's push on the momenta, A(s, a) - A(s, 0) ``(B, n)``, zero at zero action; None without one."""
+        if self.action_net is None:
+            return None
+        at_zero = self.normalize_act(th.zeros_like(action))
+        # (2, B, 2n + act_dim) -> (2, B, n) in one pass
+        pushed = th.cat([latent, self.normalize_act(action)], -1)
+        forces = self.action_net(th.stack([pushed, th.cat([latent, at_zero], -1)]))
+        return forces[0] - forces[1]
+
+    # -- the contract --------------------------------------------------------------------------------------------
+    def encode(self, observations: th.Tensor) -> th.Tensor:
+        """The mean of q(s | k frames) ``(B, 2n)``: the latent state at the k-th frame."""
+        return self._encoder_stats(self._frames(observations))[0]
+
+    def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
+        if self.latent_net is not None:
+            return latent + self.latent_net(th.cat([latent, self.normalize_act(action)], -1))
+        q, p = latent.split(self.latent_dim, -1)
+        hamiltonian = self.hamiltonian_net
+
+        def gradient(q: th.Tensor, p: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+            grad = hamiltonian.gradient(th.cat([q, p], -1))
+            return grad[..., : self.latent_dim], grad[..., self.latent_dim :]
+
+        q_next, p_next = INTEGRATORS[self.integrator](
+            gradient, q, p, self.dt * self.time_scale, self.force(latent, action)
+        )
+        return th.cat([q_next, p_next], -1)
+
+    def decode(self, latent: th.Tensor) -> th.Tensor:
+        """``(B, 2n) -> (B, S * S * 3)`` in [0, 1]; the Hamiltonian models draw the frame from the positions q alone."""
+        return self._decode_unclipped(latent).clamp(0.0, 1.0)
+
+    def _decode_unclipped(self, latent: th.Tensor) -> th.Tensor:
+        """What training fits: clipping would stop the gradient of every pixel predicted outside [0, 1]."""
+        return self.decoder(latent[..., : self.latent_dim] if self.dynamics == "hamiltonian" else latent)
+
+    def _unroll(self, latent: th.Tensor, actions: th.Tensor, clip: bool = True) -> th.Tensor:
+        """Decoded frames ``(B, T + 1, obs_dim)`` of the latent state and T steps under ``actions (B, T, act_dim)``."""
+        states = [latent]
+        for t in range(actions.shape[1]):
+            states.append(self.step(states[-1], actions[:, t]))
+        # T + 1 states (B, 2n) -> (B * (T + 1), 2n) -> one decoder pass -> (B, T + 1, obs_dim)
+        stacked = th.stack(states, 1).flatten(0, 1)
+        decoded = self.decode(stacked) if clip else self._decode_unclipped(stacked)
+        return decoded.unflatten(0, (latent.shape[0], actions.shape[1] + 1))
+
+    def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        k = self.n_encoder_frames
+        if actions.shape[1] < k - 1:
+            raise ValueError(f"{self.name} seeds on {k} frames: pass at least {k - 1} actions (those within the seed)")
+        frames = self._frames(observations)
+        predicted = self._unroll(self.encode(frames), actions[:, k - 1 :])
+        return th.cat([frames[:, : k - 1].to(predicted.dtype), predicted], 1)
+
+    def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        k = self.n_encoder_frames
+        mean, log_var = self._encoder_stats(observations[:, :k])
+        latent = mean + th.randn_like(mean) * (0.5 * log_var).exp() if self.training else mean
+        decoded = self._unroll(latent, actions[:, k - 1 :], clip=False)
+        error = decoded - observations[:, k - 1 :]
+        mse = (error**2).mean()
+        kl = 0.5 * (mean**2 + log_var.exp() - 1.0 - log_var).sum(-1).mean()
+        # Relative to the threshold: a frame's error is a small number (the links cover a few percent of it), and
+        # GECO's multiplier moves by exp(nu * C) a step, so C = mse - k would leave it, and the KL, where they start.
+        loss, metrics = self.geco(kl, {"reconstruction": mse / self.k_reconstruction - 1.0})
+        metrics.update({"loss": loss.detach(), "kl": kl.detach(), "pixel_mse": mse.detach()})
+        return loss, metrics
+
+    def _check_window(self, observations: th.Tensor, actions: th.Tensor) -> None:
+        super()._check_window(observations, actions)
+        if actions.shape[1] < self.n_encoder_frames:
+            raise ValueError(
+                f"{self.name} seeds on {self.n_encoder_frames} frames and predicts from there: windows need at "
+                f"least {self.n_encoder_frames} steps, got {actions.shape[1]}"
+            )
+
+
+PIXEL_WORLD_MODELS: dict[str, dict[str, Any]] = {
+    "pixel_achgn": {"dynamics": "hamiltonian", "action_mode": "embedding"},
+    "pixel_hgn": {"dynamics": "hamiltonian", "action_mode": "none"},
+    "pixel_dnn": {"dynamics": "mlp"},
+}
+"""name -> the preset keywords of :class:`PixelWorldModel`."""
+
+
+def make_pixel_world_model(
+    name: str,
+    *,
+    system: str | PhysicsSpec | None = None,
+    act_dim: int | None = None,
+    dt: float | None = None,
+    **kwargs: Any,
+) -> PixelWorldModel:
+    """Build the pixel model ``name`` for one of the seven systems (``system=``) or given ``act_dim`` and ``dt``.
+
+    :param kwargs: :class:`PixelWorldModel`'s keywords (``frame_size=32``, ...) on top of the name's preset.
+    """
+    if name not in PIXEL_WORLD_MODELS:
+        raise UnknownWorldModelError(
+            f"Unknown pixel world model {name!r}. Valid names: {', '.join(PIXEL_WORLD_MODELS)}."
+        )
+    spec: PhysicsSpec | None = None
+    if system is not None:
+        spec = system if isinstance(system, PhysicsSpec) else get_physics_spec(system)
+        act_dim, dt = spec.act_dim, spec.dt
+    if act_dim is None or dt is None:
+        raise ValueError("make_pixel_world_model needs system=, or both act_dim= and dt=")
+    kwargs.pop("obs_dim", None)  # a saved config records it; the frame size decides it
+    model = PixelWorldModel(0, act_dim, dt, physics_spec=spec, **{**PIXEL_WORLD_MODELS[name], **kwargs})
+    model.name = name
+    return model

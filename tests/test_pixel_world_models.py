@@ -1,0 +1,157 @@
+"""Pixel world models: shapes through encoder, step and decoder, the rollout's alignment, the physics of the latent
+step against a reference computed here, save/load, and clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_achgn.world_models import (
+    CheckpointMismatchError,
+    WorldModelTrainer,
+    autograd_input_gradient,
+    load_world_model,
+    save_world_model,
+)
+from sb3_achgn.world_models.pixels import (
+    PIXEL_WORLD_MODELS,
+    frames_to_observations,
+    make_pixel_world_model,
+    observations_to_frames,
+)
+
+SIZE = 16
+
+
+def _model(name: str, **kwargs):
+    th.manual_seed(0)
+    return make_pixel_world_model(name, system="pendulum", frame_size=SIZE, conv_width=8, hidden_size=32, **kwargs)
+
+
+def _window(batch: int = 3, steps: int = 5, act_dim: int = 1, seed: int = 0) -> tuple[th.Tensor, th.Tensor]:
+    generator = th.Generator().manual_seed(seed)
+    observations = th.rand(batch, steps + 1, SIZE * SIZE * 3, generator=generator)
+    actions = th.rand(batch, steps, act_dim, generator=generator) * 2 - 1
+    return observations, actions
+
+
+@pytest.mark.parametrize("name", list(PIXEL_WORLD_MODELS))
+def test_shapes_through_encoder_step_decoder_and_rollout(name: str) -> None:
+    model = _model(name)
+    observations, actions = _window()
+    latent = model.encode(observations[:, :3])
+    assert latent.shape == (3, 2 * model.latent_dim)
+    assert model.step(latent, actions[:, 0]).shape == latent.shape
+    frame = model.decode(latent)
+    assert frame.shape == (3, SIZE * SIZE * 3)
+    assert float(frame.detach().min()) >= 0.0 and float(frame.detach().max()) <= 1.0
+    rollout = model.rollout(observations, actions)
+    assert rollout.shape == observations.shape
+    # The first k - 1 entries are the seed frames as given; entry k - 1 is the decoded seed state.
+    assert th.equal(rollout[:, :2], observations[:, :2])
+    assert th.allclose(rollout[:, 2], frame, atol=1e-6)
+
+
+def test_hamiltonian_step_is_euler_on_the_learned_h_with_a_force_that_vanishes_at_zero_action() -> None:
+    model = _model("pixel_achgn").double()
+    latent = th.randn(4, 2 * model.latent_dim, dtype=th.float64)
+    n = model.latent_dim
+    grad = autograd_input_gradient(model.hamiltonian_net, latent)  # the reference: autograd
+    q, p = latent[:, :n], latent[:, n:]
+    expected = th.cat([q + model.dt * grad[:, n:], p - model.dt * grad[:, :n]], -1)
+    zero = th.zeros(4, 1, dtype=th.float64)
+    assert th.allclose(model.force(latent, zero), th.zeros(4, n, dtype=th.float64), atol=1e-12)
+    assert th.allclose(model.step(latent, zero), expected, atol=1e-10)
+    pushed = model.step(latent, th.ones(4, 1, dtype=th.float64))
+    # A push moves only the momenta, and by the force
+    assert th.allclose(pushed[:, :n], expected[:, :n], atol=1e-10)
+    assert th.allclose(pushed[:, n:] - expected[:, n:], model.force(latent, th.ones(4, 1, dtype=th.float64)))
+
+
+def test_hgn_ignores_the_actions_and_the_dnn_has_no_hamiltonian() -> None:
+    hgn = _model("pixel_hgn")
+    observations, actions = _window()
+    assert hgn.force(hgn.encode(observations[:, :3]), actions[:, 0]) is None
+    assert th.equal(hgn.rollout(observations, actions), hgn.rollout(observations, -actions))
+    dnn = _model("pixel_dnn")
+    assert not th.equal(dnn.rollout(observations, actions), dnn.rollout(observations, -actions))
+    with pytest.raises(AttributeError, match="no Hamiltonian"):
+        dnn.hamiltonian(dnn.encode(observations[:, :3]))
+
+
+def test_the_hamiltonian_models_draw_frames_from_the_positions_alone() -> None:
+    model = _model("pixel_achgn")
+    latent = th.randn(2, 2 * model.latent_dim)
+    moved = latent.clone()
+    moved[:, model.latent_dim :] += 5.0  # other momenta, the same positions
+    assert th.equal(model.decode(latent), model.decode(moved))
+
+
+def test_frames_and_observations_round_trip() -> None:
+    frames = np.random.default_rng(0).integers(0, 256, size=(2, 3, SIZE, SIZE, 3), dtype=np.uint8)
+    observations = frames_to_observations(frames)
+    assert observations.shape == (2, 3, SIZE * SIZE * 3) and observations.dtype == np.float32
+    assert float(observations.max()) <= 1.0
+    np.testing.assert_array_equal(observations_to_frames(observations, SIZE), frames)
+    np.testing.assert_allclose(frames_to_observations(th.as_tensor(frames)).numpy(), observations)
+    with pytest.raises(ValueError, match="square RGB"):
+        frames_to_observations(frames[..., :2])
+
+
+@pytest.mark.parametrize("name", list(PIXEL_WORLD_MODELS))
+def test_save_and_load_give_the_same_predictions(name: str, tmp_path) -> None:
+    model = _model(name, latent_dim=3)
+    observations, actions = _window()
+    model.set_normalization(observations.reshape(-1, model.obs_dim), actions.reshape(-1, 1) * 0.5)
+    path = save_world_model(model, tmp_path / "model.pt")
+    loaded = load_world_model(path, name=name, system="pendulum")
+    assert loaded.config == model.config
+    model.eval(), loaded.eval()
+    assert th.equal(loaded.rollout(observations, actions), model.rollout(observations, actions))
+    other = next(other for other in PIXEL_WORLD_MODELS if other != name)
+    with pytest.raises(CheckpointMismatchError, match=f"holds a '{name}' world model"):
+        load_world_model(path, name=other)
+
+
+def test_normalization_leaves_the_frames_in_their_own_units() -> None:
+    model = _model("pixel_achgn")
+    observations, actions = _window()
+    model.set_normalization(observations.reshape(-1, model.obs_dim), 3.0 * actions.reshape(-1, 1))
+    assert th.equal(model.obs_mean, th.zeros(model.obs_dim)) and th.equal(model.obs_std, th.ones(model.obs_dim))
+    assert float(model.act_std) == pytest.approx(float((3.0 * actions).std()), rel=1e-5)
+
+
+def test_training_on_one_batch_lowers_its_pixel_error() -> None:
+    model = _model("pixel_achgn")
+    _, actions = _window(batch=4, steps=4)
+    # Dark frames with a bright square that moves one pixel a step: far from the initial grey decoder output
+    observations = th.zeros(4, 5, SIZE, SIZE, 3)
+    for t in range(5):
+        observations[:, t, 4:8, 2 + t : 6 + t] = 0.9
+    observations = observations.flatten(2)
+    model.eval()
+    before = float(model.loss(observations, actions)[1]["pixel_mse"])
+    trainer = WorldModelTrainer(model, learning_rate=3e-3, progress_bar=False, seed=0)
+    for _ in range(30):
+        trainer.train_step(observations, actions)
+    model.eval()
+    after = float(model.loss(observations, actions)[1]["pixel_mse"])
+    assert after < 0.8 * before
+
+
+def test_bad_input_is_refused_with_the_fix() -> None:
+    with pytest.raises(ValueError, match="power of two"):
+        make_pixel_world_model("pixel_achgn", system="pendulum", frame_size=24)
+    with pytest.raises(ValueError, match="Valid names: pixel_achgn"):
+        make_pixel_world_model("pixel_lnn", system="pendulum")
+    model = _model("pixel_dnn")
+    observations, actions = _window(steps=2)
+    with pytest.raises(ValueError, match="at least 3 steps"):
+        model.loss(observations, actions)
+    observations, actions = _window()
+    observations[0, 1, 5] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        model.loss(observations, actions)
+    with pytest.raises(ValueError, match="at least 2 actions"):
+        model.rollout(observations[:, :3], actions[:, :1])
