@@ -19,7 +19,9 @@ from mujoco import rollout
 from tqdm.auto import tqdm
 
 from sb3_achgn.data.dataset import TrajectoryDataset
+from sb3_achgn.data.render import checked_view, render_frames
 from sb3_achgn.envs import ControlSystemEnv, get_physics_spec, make
+from sb3_achgn.envs.rewards import CART_MARGIN
 
 _ACTION_STREAM = 1  # seeds the action generator apart from the environment's reset generator
 _STATE_STREAM = 2  # seeds the whole-range initial states apart from both
@@ -29,7 +31,7 @@ INITIAL_STATE_DISTRIBUTIONS = ("paper", "whole_range")
 """``"paper"``: the environment's resets (hanging at rest, 0.01 noise); ``"whole_range"``: see
 :func:`sample_initial_states`."""
 
-CART_RANGE = 2.0
+CART_RANGE = CART_MARGIN
 """Half-width (m) of the whole-range cart positions. The reward's centring term is shaped on |x| <= 2 m (margin 2)
 and constant beyond, so this is where the cart's position matters to the task; the physics is the same at any x."""
 
@@ -189,10 +191,7 @@ def generate_trajectories(
     if n_trajectories < 1 or length < 1:
         raise ValueError(f"n_trajectories and length must be positive, got {n_trajectories} and {length}")
     if render is not None:
-        # render.py takes CART_RANGE from here, so it is imported when needed; the view is checked before simulating.
-        from sb3_achgn.data.render import checked_view, render_frames
-
-        checked_view(spec.name, render, render_extent)
+        checked_view(spec.name, render, render_extent)  # before simulating
     given = actions is not None
     actions = _checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
     env = ControlSystemEnv(spec.name)

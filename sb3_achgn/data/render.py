@@ -20,8 +20,8 @@ import mujoco
 import numpy as np
 from tqdm.auto import tqdm
 
-from sb3_achgn.data.generate import CART_RANGE
 from sb3_achgn.envs import ASSETS, get_physics_spec
+from sb3_achgn.envs.rewards import CART_MARGIN
 
 FRAME_SIZE = 64
 """Default side of the square frames in pixels."""
@@ -58,10 +58,11 @@ def _gl_context(size: int) -> Any:
 
 def default_extent(system: str) -> float:
     """Half-height in metres of the default view of ``system``: the chain's reach, each link 1 m, plus
-    :data:`VIEW_MARGIN`, plus :data:`~sb3_achgn.data.CART_RANGE` where a cart slides (whole-range initial cart
-    positions stay in view; a cart driven further leaves the frame)."""
+    :data:`VIEW_MARGIN`, plus the reward's centring margin (2 m: the track on which the task cares where the cart
+    is, and the half-width of :func:`~sb3_achgn.data.sample_initial_states`' cart positions) where a cart slides; a
+    cart driven further leaves the frame."""
     spec = get_physics_spec(system)
-    return len(spec.link_coordinates) + VIEW_MARGIN + (CART_RANGE if spec.has_cart else 0.0)
+    return len(spec.link_coordinates) + VIEW_MARGIN + (CART_MARGIN if spec.has_cart else 0.0)
 
 
 def checked_view(system: str, size: int, extent: float | None) -> tuple[str, int, float]:
