@@ -1,4 +1,5 @@
-"""Batched trajectory generation for the seven systems, rendered frames, datasets and training/test windows."""
+"""Batched trajectory generation for the seven systems, rendered frames (and environments observed through them),
+datasets and training/test windows."""
 
 from sb3_achgn.data.dataset import (
     GENERATOR_VERSION,
@@ -18,6 +19,7 @@ from sb3_achgn.data.generate import (
     system_energy,
     uniform_actions,
 )
+from sb3_achgn.data.pixel_env import PixelObservations, make_pixel_env
 from sb3_achgn.data.render import FRAME_SIZE, FrameRenderer, default_extent, render_frames, world_to_pixel
 
 __all__ = [
@@ -29,11 +31,13 @@ __all__ = [
     "DatasetFileError",
     "FrameRenderer",
     "InitialStates",
+    "PixelObservations",
     "TrajectoryDataset",
     "Windows",
     "default_extent",
     "generate_trajectories",
     "generate_with_env_loop",
+    "make_pixel_env",
     "render_frames",
     "reset_states",
     "sample_initial_states",
