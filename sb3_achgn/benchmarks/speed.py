@@ -14,11 +14,16 @@ it).
 
 Section ``data``: environment steps per second of the batched generator (``mujoco.rollout``, all cores)
 against a Python loop over ``env.step`` (an env from ``gymnasium.make``, as a user makes it), on the same
-system, seed and kind of actions, alternating the two in one process; medians over repeats.
+system, seed and kind of actions, alternating the two in one process; medians over repeats. Beside them, in the same
+rounds, the batched generator that also renders every state (``render=32`` and ``render=64``: one frame per step
+drawn by Mesa's EGL on the CPU), on fewer trajectories (``--render-trajectories``), and its rate against the plain one.
 
 Section ``dyna`` (``dyna_speed``): ACHGNDyna's wall-clock per environment step against SB3's SAC at the same
 updates per step, one row per world model, alternating rounds in one process; and the wall-clock of one world-model
 refit (a fixed number of gradient steps) with the replay buffer filled to 1e4 and to 1e6 transitions, and their ratio.
+
+Section ``pixels`` (``pixel_speed``): wall-clock of one gradient step of the pixel world models at each frame size,
+against the state-vector AC-HGN with the same batch and window, alternating rounds in one process.
 
 Section ``dreamer`` (``dreamer_speed``): ACHGNDreamer's wall-clock per environment step against SAC at one update per
 step (a behaviour update through the model for the Dreamer), with its world model's updates per step on top, one row
@@ -41,6 +46,7 @@ from tqdm.auto import tqdm
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
 from sb3_achgn.benchmarks.dreamer_speed import bench_dreamer_step_cost, dreamer_markdown
 from sb3_achgn.benchmarks.dyna_speed import bench_refit_cost, bench_step_cost, dyna_markdown
+from sb3_achgn.benchmarks.pixel_speed import bench_pixels, pixel_markdown
 from sb3_achgn.benchmarks.world_model_speed import (
     bench_ensemble,
     bench_ensemble_accuracy,
@@ -56,7 +62,7 @@ from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
 
-SECTIONS = ("world_model", "ensemble", "dyna", "dreamer", "data")
+SECTIONS = ("world_model", "ensemble", "dyna", "dreamer", "data", "pixels")
 """The report's sections, in order; ``--only`` picks one."""
 
 
@@ -73,11 +79,15 @@ def bench_data(
     length: int,
     repeats: int,
     threads: int | None,
+    render_sizes: tuple[int, ...] = (),
+    render_trajectories: int = 8,
 ) -> list[dict[str, Any]]:
-    """Median steps/s of the batched generator and of the env.step loop, per system."""
+    """Median steps/s of the batched generator and of the env.step loop, per system; and of the batched generator
+    rendering frames of each of ``render_sizes`` (on ``render_trajectories`` trajectories), in the same rounds."""
     rows = []
     for name in tqdm(systems, desc="data generation", disable=not show_progress()):
         batched, loop = [], []
+        rendered: dict[str, list[float]] = {str(size): [] for size in render_sizes}
         for repeat in range(repeats):
             batched.append(
                 steps_per_second(
@@ -85,16 +95,27 @@ def bench_data(
                 )
             )
             loop.append(steps_per_second(generate_with_env_loop, name, loop_trajectories, length, seed=repeat))
-        rows.append(
-            {
-                "system": name,
-                "batched_steps_per_s": statistics.median(batched),
-                "loop_steps_per_s": statistics.median(loop),
-                "ratio": statistics.median(batched) / statistics.median(loop),
-                "batched_runs": batched,
-                "loop_runs": loop,
-            }
-        )
+            for size in render_sizes:
+                rendered[str(size)].append(
+                    steps_per_second(
+                        generate_trajectories, name, render_trajectories, length, seed=repeat, n_threads=threads,
+                        render=size,
+                    )
+                )  # fmt: skip
+        row = {
+            "system": name,
+            "batched_steps_per_s": statistics.median(batched),
+            "loop_steps_per_s": statistics.median(loop),
+            "ratio": statistics.median(batched) / statistics.median(loop),
+            "batched_runs": batched,
+            "loop_runs": loop,
+        }
+        if render_sizes:
+            medians = {size: statistics.median(runs) for size, runs in rendered.items()}
+            row["rendered_steps_per_s"] = medians
+            row["rendered_ratio"] = {size: rate / row["batched_steps_per_s"] for size, rate in medians.items()}
+            row["rendered_runs"] = rendered
+        rows.append(row)
     return rows
 
 
@@ -121,6 +142,28 @@ def data_markdown(rows: list[dict[str, Any]], settings: dict[str, Any]) -> str:
         "",
         markdown_table(frame, align=("left", "right", "right", "right")),
     ]
+    sizes = settings.get("render_sizes") or ()
+    if sizes and all("rendered_steps_per_s" in row for row in rows):
+        columns = ["system", "mujoco.rollout (steps/s)"]
+        for size in sizes:
+            columns += [f"+ {size} px frames (steps/s)", f"slowdown {size} px"]
+        records = []
+        for row in rows:
+            record = {"system": row["system"], "mujoco.rollout (steps/s)": f"{row['batched_steps_per_s']:,.0f}"}
+            for size in sizes:
+                record[f"+ {size} px frames (steps/s)"] = f"{row['rendered_steps_per_s'][str(size)]:,.0f}"
+                record[f"slowdown {size} px"] = f"{1 / row['rendered_ratio'][str(size)]:,.0f}x"
+            records.append(record)
+        lines += [
+            "",
+            "### Batched data generation with rendered frames",
+            "",
+            "The batched generator rendering every state (`generate_trajectories(..., render=size)`, one frame per "
+            f"step, drawn on the CPU) on {settings['render_trajectories']} trajectories of {settings['length']} "
+            "steps, in the same rounds as the table above; slowdown: the plain generator's rate over its rate.",
+            "",
+            markdown_table(pd.DataFrame(records, columns=columns), align=("left", *["right"] * (len(columns) - 1))),
+        ]
     return "\n".join(lines)
 
 
@@ -133,6 +176,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--length", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="MuJoCo rollout threads (default: all cores)")
+    parser.add_argument(
+        "--render-sizes", default="32,64", help="data section: frame sizes to generate with, comma-separated ('': none)"
+    )
+    parser.add_argument(
+        "--render-trajectories", type=int, default=8, help="data section: trajectories of the rendering generator"
+    )
     parser.add_argument("--wm-system", default="cart2pole", help="world-model section: the system's sizes")
     parser.add_argument("--wm-width", type=int, default=256)
     parser.add_argument("--wm-batch", type=int, default=256)
@@ -186,6 +235,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--dreamer-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
         help="dreamer section: further ACHGNDreamer keywords, e.g. --dreamer-kwargs imagination_horizon=8",
     )  # fmt: skip
+    parser.add_argument("--pixel-system", default="pendulum", help="pixels section: the system")
+    parser.add_argument("--pixel-models", default="pixel_achgn,pixel_dnn", help="pixels section: pixel world models")
+    parser.add_argument("--pixel-sizes", default="32,64", help="pixels section: frame sizes, comma-separated")
+    parser.add_argument("--pixel-batch", type=int, default=16, help="pixels section: windows per batch")
+    parser.add_argument("--pixel-unroll", type=int, default=12, help="pixels section: steps per window")
+    parser.add_argument("--pixel-iterations", type=int, default=5, help="pixels section: steps per timed round")
     parser.add_argument("--torch-threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--output", type=Path, default=None, help="folder for speed.json and speed.md")
     args = parser.parse_args(argv)
@@ -245,7 +300,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         sections.append(dreamer_markdown(report["dreamer"]))
     if args.only in ("all", "data"):
         settings = {key: getattr(args, key) for key in ("batched_trajectories", "loop_trajectories", "length")}
-        settings.update(repeats=args.repeats, threads=args.threads)
+        render_sizes = tuple(int(size) for size in args.render_sizes.split(",") if size.strip())
+        settings.update(
+            repeats=args.repeats, threads=args.threads, render_sizes=render_sizes,
+            render_trajectories=args.render_trajectories,
+        )  # fmt: skip
         rows = bench_data(
             parse_systems(args.systems),
             args.batched_trajectories,
@@ -253,9 +312,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             args.length,
             args.repeats,
             args.threads,
+            render_sizes,
+            args.render_trajectories,
         )
         report["data"] = {"settings": settings, "rows": rows}
         sections.append(data_markdown(rows, settings))
+    if args.only in ("all", "pixels"):
+        report["pixels"] = bench_pixels(
+            args.pixel_system, args.pixel_models.split(","), [int(size) for size in args.pixel_sizes.split(",")],
+            args.pixel_batch, args.pixel_unroll, args.pixel_iterations, args.repeats,
+        )  # fmt: skip
+        sections.append(pixel_markdown(report["pixels"]))
     markdown = "\n".join(sections)
     json_path, _ = write_report(args.output or default_output("speed"), "speed", report, markdown)
     console = Console()

@@ -1,0 +1,345 @@
+"""``python -m sb3_achgn.benchmarks.pixels``: the world models of rendered frames, on the pendulum and the cartpole.
+
+What it measures (docs/world_models.md, "From pixels"), for every system and pixel model, on held-out trajectories:
+
+- the **32-step pixel MSE**: from k seed frames and the actions alone, 32 frames predicted open loop; the squared
+  error per pixel and channel (frames in [0, 1]), averaged over the 32 frames, with a 95% confidence interval over
+  test windows. The ``last_frame`` row predicts the last seed frame throughout: a model that learned no motion.
+- a **linear probe** of the true state from the latent: ridge regression from the encoded seed state to the
+  system's observation vector at the last seed frame (cos/sin of the angles, cart position, velocities), fitted on
+  the training windows; R^2 on the test windows, separately for the positions, the velocities, and the positions'
+  rates of change over the last seed step (the motion a latent that embeds angles on a circle can show linearly).
+- the **energy rank correlation** rho (Spearman) between the learned H at the encoded seed states and the true energy
+  of those states (Hamiltonian models only; -1 is as good as +1: H is defined up to sign and offset).
+- a figure of the predicted frames beside the true ones over the 32 steps, and the pixel MSE per predicted step.
+
+Every model of a system trains on the same frames, for the same gradient steps, from the same seed, early-stopped
+on validation trajectories; wall-clock per gradient step is recorded. Outputs in ``--output``: ``results.csv``,
+``per_step.csv``, ``pixels.md`` / ``pixels.json``, ``frames_<system>.png``, ``pixel_mse_per_step.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch as th
+from scipy import stats
+from tqdm.auto import tqdm
+
+from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
+from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, sample_initial_states, system_energy
+from sb3_achgn.envs import get_physics_spec
+from sb3_achgn.envs.registration import parse_systems
+from sb3_achgn.utils.figures import subplots
+from sb3_achgn.utils.paths import default_output
+from sb3_achgn.utils.progress import show_progress
+from sb3_achgn.utils.tables import markdown_table
+from sb3_achgn.world_models import WorldModelTrainer, save_world_model
+from sb3_achgn.world_models.evaluation import mean_ci95
+from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model, pixel_windows
+
+PROG = "python -m sb3_achgn.benchmarks.pixels"
+PREDICTED_STEPS = 32
+"""Frames predicted open loop after the seed (the paper's test windows are 32 steps)."""
+STATIC = "last_frame"
+"""The row that predicts the last seed frame throughout."""
+
+
+@dataclass
+class PixelProtocol:
+    """Data, model and training settings of the pixel benchmark; each is a flag (``--gradient-steps 500``)."""
+
+    frame_size: int = 32
+    """Frames of S x S pixels (32: the CPU option; 64 costs 3.6x per step)."""
+    n_train: int = 160
+    """Training trajectories (a tenth of them held out for validation)."""
+    n_test: int = 48
+    """Test trajectories (one 34-step test window each; the probe reads every 4th state)."""
+    length: int = 64
+    """Steps per trajectory."""
+    cart_range: float = 0.5
+    """Half-width (m) of the cart's initial positions; the view is wide enough for the cart to drift 0.5 m further."""
+    n_encoder_frames: int = 3
+    """Seed frames k."""
+    latent_dim: int = 4
+    """n: every model's latent state has 2n numbers."""
+    window_steps: int = 12
+    """Steps of a training window."""
+    window_stride: int = 4
+    """Steps between the starts of training windows."""
+    gradient_steps: int = 6000
+    batch_size: int = 16
+    eval_every: int = 250
+    patience: int = 4
+    seed: int = 0
+
+
+def _extent(system: str, cart_range: float) -> float:
+    """Half-height (m) of the view: the chain's reach, a margin, and the cart's range with room to drift."""
+    spec = get_physics_spec(system)
+    return len(spec.link_coordinates) + 0.25 + (cart_range + 0.5 if spec.has_cart else 0.0)
+
+
+def make_pixel_data(system: str, protocol: PixelProtocol, n: int, seed: int) -> TrajectoryDataset:
+    """``n`` rendered trajectories from whole-range initial states (cart positions within ``cart_range``)."""
+    initial = sample_initial_states(system, n, seed, cart_range=protocol.cart_range)
+    return generate_trajectories(
+        system,
+        n,
+        protocol.length,
+        seed=seed,
+        initial_states=initial,
+        render=protocol.frame_size,
+        render_extent=_extent(system, protocol.cart_range),
+    )
+
+
+def probe_targets(dataset: TrajectoryDataset, steps: int, stride: int, k: int) -> np.ndarray:
+    """What the probe predicts at the k-th frame of each window: ``(W, obs_dim + n_positions)``.
+
+    The observation vector (positions: x, cos and sin of each angle; then the velocities), and the rate of change of
+    the positions over the last seed step (``(x_k - x_{k-1}) / dt``). The velocities proper are no linear function
+    of a latent that embeds an angle on a circle: q' = d/dt (cos q, sin q) = q_dot (-sin q, cos q) is bilinear in
+    the angle and q_dot, while the rates are what a latent state (q, p) with p linear in the motion shows.
+    """
+    observations = dataset.windows(steps, stride).observations
+    n_positions = get_physics_spec(dataset.system).n_positions
+    rates = (observations[:, k - 1, :n_positions] - observations[:, k - 2, :n_positions]) / dataset.dt
+    return np.concatenate([observations[:, k - 1], rates], -1)
+
+
+def ridge_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray) -> np.ndarray:
+    """R^2 per target ``(obs_dim,)`` on the test set of a ridge regression (alpha 1e-3, standardized inputs)."""
+    mean, std = train_x.mean(0), train_x.std(0) + 1e-8
+    design = np.c_[(train_x - mean) / std, np.ones(len(train_x))]
+    penalty = 1e-3 * len(train_x) * np.eye(design.shape[1])
+    penalty[-1, -1] = 0.0  # the intercept is not shrunk
+    weights = np.linalg.solve(design.T @ design + penalty, design.T @ train_y)
+    predicted = np.c_[(test_x - mean) / std, np.ones(len(test_x))] @ weights
+    residual = ((test_y - predicted) ** 2).sum(0)
+    total = ((test_y - test_y.mean(0)) ** 2).sum(0)
+    return 1.0 - residual / np.maximum(total, 1e-12)
+
+
+@th.no_grad()
+def _predict(model: Any, windows: Windows, batch_size: int = 64) -> np.ndarray:
+    model.eval()
+    out = []
+    for start in range(0, len(windows), batch_size):
+        observations = th.tensor(windows.observations[start : start + batch_size])
+        actions = th.tensor(windows.actions[start : start + batch_size])
+        out.append(model.rollout(observations[:, : model.n_encoder_frames], actions).numpy())
+    return np.concatenate(out)
+
+
+@th.no_grad()
+def _encode(model: Any, windows: Windows) -> np.ndarray:
+    model.eval()
+    return np.concatenate(
+        [
+            model.encode(th.as_tensor(windows.observations[start : start + 256, : model.n_encoder_frames])).numpy()
+            for start in range(0, len(windows), 256)
+        ]
+    )
+
+
+def run_system(system: str, models: list[str], protocol: PixelProtocol, output: Path, progress: bool) -> dict:
+    """Train and score every model on one system; returns rows, per-step errors and the frames for the figure."""
+    th.set_num_threads(1)
+    th.set_flush_denormal(True)  # a decoder fitted to dark frames runs 4.7x slower per step on denormal floats
+    spec = get_physics_spec(system)
+    k, steps = protocol.n_encoder_frames, protocol.window_steps
+    test_steps = k - 1 + PREDICTED_STEPS
+    data = make_pixel_data(system, protocol, protocol.n_train, protocol.seed)
+    test_data = make_pixel_data(system, protocol, protocol.n_test, protocol.seed + 1000)
+    train_data, val_data = data.split(0.1, protocol.seed)
+    train = pixel_windows(train_data.windows(steps, protocol.window_stride))
+    val = pixel_windows(val_data.windows(steps, steps))
+    test = pixel_windows(test_data.windows(test_steps, test_steps))
+    # The probe and the energy correlation read the seeds of short windows every 4 steps of the test trajectories.
+    probe_test = pixel_windows(test_data.windows(k, 4))
+    probe_train_y = probe_targets(train_data, steps, protocol.window_stride, k)
+    probe_test_y = probe_targets(test_data, k, 4, k)
+    q, q_dot = spec.obs_to_generalized(probe_test_y[:, : spec.obs_dim])
+    energy = system_energy(system, q, q_dot)
+    n_positions = spec.n_positions
+    target = test.observations[:, k:]
+    rows, per_step, predictions = [], {}, {}
+
+    static = np.repeat(test.observations[:, k - 1 : k], PREDICTED_STEPS, 1)
+    errors = ((static - target) ** 2).mean(-1)  # (W, 32)
+    mse, ci = mean_ci95(errors.mean(1))
+    rows.append(dict(system=system, model=STATIC, pixel_mse=mse, ci95=ci, n_windows=len(test)))
+    per_step[STATIC] = errors.mean(0)
+    for name in models:
+        th.manual_seed(protocol.seed)
+        model = make_pixel_world_model(
+            name, system=system, frame_size=protocol.frame_size, n_encoder_frames=k, latent_dim=protocol.latent_dim
+        )
+        trainer = WorldModelTrainer(
+            model,
+            gradient_steps=protocol.gradient_steps,
+            batch_size=protocol.batch_size,
+            eval_every=protocol.eval_every,
+            patience=protocol.patience,
+            seed=protocol.seed,
+            progress_bar=progress,
+        )
+        result = trainer.fit(train, val)
+        save_world_model(model, output / "models" / f"{system}_{name}.pt", metadata={"protocol": asdict(protocol)})
+        predicted = _predict(model, test)
+        errors = ((predicted[:, k:] - target) ** 2).mean(-1)
+        mse, ci = mean_ci95(errors.mean(1))
+        test_latents = _encode(model, probe_test)
+        r2 = ridge_probe(_encode(model, train), probe_train_y, test_latents, probe_test_y)
+        rho = float("nan")
+        if hasattr(model, "hamiltonian") and model.hamiltonian_net is not None:
+            with th.no_grad():
+                h = model.hamiltonian(th.as_tensor(test_latents)).numpy()
+            rho = float(stats.spearmanr(h, energy).statistic)
+        rows.append(
+            dict(
+                system=system,
+                model=name,
+                pixel_mse=mse,
+                ci95=ci,
+                n_windows=len(test),
+                probe_r2_positions=float(r2[:n_positions].mean()),
+                probe_r2_velocities=float(r2[n_positions : spec.obs_dim].mean()),
+                probe_r2_position_rates=float(r2[spec.obs_dim :].mean()),
+                energy_rho=rho,
+                best_step=result.best_step,
+                steps=result.steps,
+                nonfinite_steps=result.nonfinite_steps,
+                train_s=result.wall_clock_s,
+                ms_per_step=1e3 * result.wall_clock_s / max(result.steps, 1),
+            )
+        )
+        per_step[name] = errors.mean(0)
+        predictions[name] = predicted[0]
+    return {"rows": rows, "per_step": per_step, "predictions": predictions, "truth": test.observations[0]}
+
+
+def frames_figure(system: str, result: dict, protocol: PixelProtocol, path: Path, every: int = 4) -> None:
+    """True frames and each model's predictions of the first test window, every ``every`` steps over 32."""
+    k, size = protocol.n_encoder_frames, protocol.frame_size
+    columns = list(range(k - 1, k + PREDICTED_STEPS, every))
+    names = ["true", *result["predictions"]]
+    figure, axes = subplots(len(names), len(columns), figsize=(1.1 * len(columns), 1.2 * len(names)), squeeze=False)
+    for row, name in enumerate(names):
+        frames = result["truth"] if name == "true" else result["predictions"][name]
+        for column, t in enumerate(columns):
+            axis = axes[row, column]
+            axis.imshow(np.clip(frames[t].reshape(size, size, 3), 0.0, 1.0), interpolation="nearest")
+            axis.set_xticks([]), axis.set_yticks([])
+            if row == 0:
+                axis.set_title(f"t+{t - k + 1}", fontsize=8)
+            if column == 0:
+                axis.set_ylabel(name, fontsize=8)
+    figure.suptitle(f"{system}: open-loop frames from {k} seed frames", fontsize=9)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+
+
+def per_step_figure(per_step: pd.DataFrame, path: Path) -> None:
+    systems = list(per_step["system"].unique())
+    figure, axes = subplots(1, len(systems), figsize=(4.5 * len(systems), 3.2), squeeze=False)
+    for axis, system in zip(axes[0], systems, strict=True):
+        for name, group in per_step[per_step["system"] == system].groupby("model", sort=False):
+            axis.plot(group["step"], group["pixel_mse"], label=name)
+        axis.set_title(system), axis.set_xlabel("predicted step"), axis.set_ylabel("pixel MSE")
+        axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+
+
+def markdown(table: pd.DataFrame, protocol: PixelProtocol, command: str, machine: dict[str, Any]) -> str:
+    shown = table.copy()
+    for column in ("pixel_mse", "ci95"):
+        shown[column] = shown[column].map(lambda value: f"{value:.5f}")
+    shown["pixel MSE (32 steps)"] = shown.pop("pixel_mse") + " ± " + shown.pop("ci95")
+    for column in ("probe_r2_positions", "probe_r2_velocities", "probe_r2_position_rates", "energy_rho"):
+        shown[column] = shown[column].map(lambda value: "" if pd.isna(value) else f"{value:.3f}")
+    shown["ms_per_step"] = shown["ms_per_step"].map(lambda value: "" if pd.isna(value) else f"{value:.0f}")
+    columns = [
+        "system", "model", "pixel MSE (32 steps)", "probe_r2_positions", "probe_r2_velocities",
+        "probe_r2_position_rates", "energy_rho", "best_step", "ms_per_step",
+    ]  # fmt: skip
+    shown["best_step"] = shown["best_step"].map(lambda value: "" if pd.isna(value) else f"{int(value)}")
+    return (
+        "# World models from pixels\n\n"
+        f"`{command}`\n\n"
+        f"{protocol.frame_size} x {protocol.frame_size} RGB frames; {protocol.n_encoder_frames} seed frames, "
+        f"{PREDICTED_STEPS} predicted; {protocol.n_train} training and {protocol.n_test} test trajectories of "
+        f"{protocol.length} steps from whole-range initial states; {protocol.gradient_steps} gradient steps "
+        f"(batch {protocol.batch_size}, windows of {protocol.window_steps} steps), seed {protocol.seed}. "
+        "Probe: R^2 of a ridge regression from the latent to the state observation (positions: cos/sin of the "
+        "angles and the cart position; velocities) and to the positions' rates of change over the last seed step, "
+        "fitted on the training windows. rho: Spearman between H and the true energy.\n\n"
+        + markdown_table(shown[columns])
+        + "\n\n"
+        + machine_line(machine)
+        + "\n"
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    parser.add_argument("--systems", default="pendulum,cartpole", help="comma-separated systems or 'all'")
+    parser.add_argument("--models", default=",".join(PIXEL_WORLD_MODELS), help="comma-separated pixel models")
+    parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/pixels-<time>)")
+    parser.add_argument("--jobs", type=int, default=1, help="systems trained in parallel processes")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    for name, value in asdict(PixelProtocol()).items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = _parser().parse_args(argv)
+    models = [name.strip() for name in args.models.split(",") if name.strip()]
+    unknown = [name for name in models if name not in PIXEL_WORLD_MODELS]
+    if unknown:
+        raise SystemExit(f"{PROG}: unknown pixel models {unknown}; valid: {', '.join(PIXEL_WORLD_MODELS)}")
+    systems = parse_systems(args.systems)
+    protocol = PixelProtocol(**{name: getattr(args, name) for name in asdict(PixelProtocol())})
+    output = args.output or default_output("pixels")
+    output.mkdir(parents=True, exist_ok=True)
+    progress = show_progress() and not args.no_progress
+    if args.jobs > 1:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(args.jobs, mp_context=context) as pool:
+            futures = [pool.submit(run_system, s, models, protocol, output, False) for s in systems]
+            results = [future.result() for future in tqdm(futures, desc="systems", disable=not progress)]
+    else:
+        results = [run_system(s, models, protocol, output, progress) for s in systems]
+    table = pd.DataFrame([row for result in results for row in result["rows"]])
+    per_step = pd.DataFrame(
+        [
+            dict(system=system, model=name, step=step + 1, pixel_mse=float(value))
+            for system, result in zip(systems, results, strict=True)
+            for name, errors in result["per_step"].items()
+            for step, value in enumerate(errors)
+        ]
+    )
+    table.to_csv(output / "results.csv", index=False)
+    per_step.to_csv(output / "per_step.csv", index=False)
+    for system, result in zip(systems, results, strict=True):
+        frames_figure(system, result, protocol, output / f"frames_{system}.png")
+    per_step_figure(per_step, output / "pixel_mse_per_step.png")
+    machine = machine_info()
+    command = command_line("sb3_achgn.benchmarks.pixels", argv)
+    report = {"command": command, "protocol": asdict(protocol), "machine": machine, "rows": table.to_dict("records")}
+    publish(output, "pixels", report, markdown(table, protocol, command, machine))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""The pixel benchmark: its linear probe against known answers, its static baseline against a computation here,
+determinism for a seed, its outputs, and clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sb3_achgn.benchmarks import pixels
+from sb3_achgn.world_models.pixels import frames_to_observations
+
+
+def test_ridge_probe_recovers_a_linear_map_and_not_noise() -> None:
+    rng = np.random.default_rng(0)
+    latents = rng.normal(size=(400, 6))
+    weights = rng.normal(size=(6, 3))
+    targets = latents @ weights + 0.5
+    r2 = pixels.ridge_probe(latents[:300], targets[:300], latents[300:], targets[300:])
+    assert r2.shape == (3,) and np.all(r2 > 0.999)
+    noise = rng.normal(size=(400, 2))
+    assert np.all(pixels.ridge_probe(latents[:300], noise[:300], latents[300:], noise[300:]) < 0.1)
+
+
+ARGS = [
+    "--systems", "pendulum", "--models", "pixel_achgn,pixel_dnn", "--frame-size", "16", "--n-train", "10",
+    "--n-test", "3", "--length", "40", "--gradient-steps", "6", "--eval-every", "3", "--batch-size", "4",
+    "--no-progress",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    first, second = tmp_path_factory.mktemp("first"), tmp_path_factory.mktemp("second")
+    pixels.main([*ARGS, "--output", str(first)])
+    pixels.main([*ARGS, "--output", str(second)])
+    return first, second
+
+
+def test_outputs_and_the_static_row(runs) -> None:
+    output, _ = runs
+    for name in ("results.csv", "per_step.csv", "pixels.md", "pixels.json", "frames_pendulum.png"):
+        assert (output / name).stat().st_size > 0
+    table = pd.read_csv(output / "results.csv")
+    assert list(table["model"]) == [pixels.STATIC, "pixel_achgn", "pixel_dnn"]
+    # The static row, recomputed here from the same test trajectories: hold the last of 3 seed frames for 32 steps
+    protocol = pixels.PixelProtocol(frame_size=16, n_train=10, n_test=3, length=40)
+    test = pixels.make_pixel_data("pendulum", protocol, 3, protocol.seed + 1000)
+    frames = frames_to_observations(test.windows(34, 34).frames)
+    expected = ((frames[:, 3:] - frames[:, 2:3]) ** 2).mean(axis=(1, 2)).mean()
+    assert table.loc[0, "pixel_mse"] == pytest.approx(expected, rel=1e-5)
+    # H exists for the Hamiltonian model only
+    assert np.isfinite(table.loc[1, "energy_rho"]) and np.isnan(table.loc[2, "energy_rho"])
+    assert len(pd.read_csv(output / "per_step.csv")) == 3 * pixels.PREDICTED_STEPS
+
+
+def test_the_same_seed_gives_the_same_numbers(runs) -> None:
+    first, second = (pd.read_csv(path / "results.csv") for path in runs)
+    scores = ["pixel_mse", "ci95", "probe_r2_positions", "probe_r2_velocities", "energy_rho", "best_step"]
+    pd.testing.assert_frame_equal(first[scores], second[scores])
+
+
+def test_unknown_models_are_refused_with_the_valid_names() -> None:
+    with pytest.raises(SystemExit, match="valid: pixel_achgn, pixel_hgn, pixel_dnn"):
+        pixels.main(["--models", "pixel_lnn"])
