@@ -10,13 +10,13 @@ pixel benchmark does; without it, a decoder trained on dark frames ran 4.7x slow
 from __future__ import annotations
 
 import statistics
-import time
 from typing import Any
 
 import pandas as pd
 import torch as th
 from tqdm.auto import tqdm
 
+from sb3_achgn.benchmarks.world_model_speed import _timed_steps
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import WorldModelTrainer, make_world_model
@@ -24,13 +24,6 @@ from sb3_achgn.world_models.pixels import make_pixel_world_model
 
 REFERENCE = "achgn"
 """The state-vector model the pixel models are timed against."""
-
-
-def _timed(trainer: WorldModelTrainer, observations: th.Tensor, actions: th.Tensor, iterations: int) -> float:
-    start = time.perf_counter()
-    for _ in range(iterations):
-        trainer.train_step(observations, actions)
-    return (time.perf_counter() - start) / iterations
 
 
 def bench_pixels(
@@ -62,7 +55,7 @@ def bench_pixels(
     times: dict[str, list[float]] = {key: [] for key in candidates}
     for _ in tqdm(range(repeats), desc="pixel models", disable=not show_progress()):
         for key, (trainer, observations, acts) in candidates.items():
-            times[key].append(_timed(trainer, observations, acts, iterations))
+            times[key].append(_timed_steps(trainer, observations, acts, iterations))
     medians = {key: statistics.median(runs) for key, runs in times.items()}
     rows = [
         {

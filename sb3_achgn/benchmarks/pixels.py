@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
 from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, sample_initial_states, system_energy
+from sb3_achgn.data.render import VIEW_MARGIN
 from sb3_achgn.envs import get_physics_spec
 from sb3_achgn.envs.registration import parse_systems
 from sb3_achgn.utils.figures import subplots
@@ -42,12 +43,14 @@ from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import WorldModelTrainer, save_world_model
-from sb3_achgn.world_models.evaluation import mean_ci95
+from sb3_achgn.world_models.evaluation import mean_ci95, predict
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model, pixel_windows
 
 PROG = "python -m sb3_achgn.benchmarks.pixels"
 PREDICTED_STEPS = 32
 """Frames predicted open loop after the seed (the paper's test windows are 32 steps)."""
+CART_DRIFT = 0.5
+"""Metres of view beyond the cart's initial range (``cart_range``), for its drift under the random pushes."""
 STATIC = "last_frame"
 """The row that predicts the last seed frame throughout."""
 
@@ -82,9 +85,9 @@ class PixelProtocol:
 
 
 def _extent(system: str, cart_range: float) -> float:
-    """Half-height (m) of the view: the chain's reach, a margin, and the cart's range with room to drift."""
+    """Half-height (m) of the view: the chain's reach, the renderer's margin, the cart's range and its drift."""
     spec = get_physics_spec(system)
-    return len(spec.link_coordinates) + 0.25 + (cart_range + 0.5 if spec.has_cart else 0.0)
+    return len(spec.link_coordinates) + VIEW_MARGIN + (cart_range + CART_DRIFT if spec.has_cart else 0.0)
 
 
 def make_pixel_data(system: str, protocol: PixelProtocol, n: int, seed: int) -> TrajectoryDataset:
@@ -126,17 +129,6 @@ def ridge_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, te
     residual = ((test_y - predicted) ** 2).sum(0)
     total = ((test_y - test_y.mean(0)) ** 2).sum(0)
     return 1.0 - residual / np.maximum(total, 1e-12)
-
-
-@th.no_grad()
-def _predict(model: Any, windows: Windows, batch_size: int = 64) -> np.ndarray:
-    model.eval()
-    out = []
-    for start in range(0, len(windows), batch_size):
-        observations = th.tensor(windows.observations[start : start + batch_size])
-        actions = th.tensor(windows.actions[start : start + batch_size])
-        out.append(model.rollout(observations[:, : model.n_encoder_frames], actions).numpy())
-    return np.concatenate(out)
 
 
 @th.no_grad()
@@ -194,13 +186,13 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
         )
         result = trainer.fit(train, val)
         save_world_model(model, output / "models" / f"{system}_{name}.pt", metadata={"protocol": asdict(protocol)})
-        predicted = _predict(model, test)
+        predicted = predict(model, test, batch_size=64)
         errors = ((predicted[:, k:] - target) ** 2).mean(-1)
         mse, ci = mean_ci95(errors.mean(1))
         test_latents = _encode(model, probe_test)
         r2 = ridge_probe(_encode(model, train), probe_train_y, test_latents, probe_test_y)
         rho = float("nan")
-        if hasattr(model, "hamiltonian") and model.hamiltonian_net is not None:
+        if model.hamiltonian_net is not None:
             with th.no_grad():
                 h = model.hamiltonian(th.as_tensor(test_latents)).numpy()
             rho = float(stats.spearmanr(h, energy).statistic)
