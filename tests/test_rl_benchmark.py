@@ -366,3 +366,23 @@ def test_dreamer_specs_and_runs(tmp_path):
     rl.check_finished_run(path, preset, "pendulum")  # the same settings resume
     with pytest.raises(ValueError, match="dreamer_kwargs"):
         rl.check_finished_run(path, replace(preset, dreamer_kwargs={}), "pendulum")
+
+
+def test_pixel_runs_observe_frames_and_score_the_model_on_predicted_frames_only(tmp_path):
+    preset = replace(
+        rl.PRESETS["pixels-cpu"], frame_size=16, system_timesteps={}, timesteps=160, eval_freq=160, eval_episodes=1,
+        learning_starts=60, max_episode_steps=40, sac_kwargs={"batch_size": 8, "buffer_size": 200},
+        dyna_kwargs={
+            "ensemble_size": 1, "n_elites": 1, "model_train_freq": 60, "model_gradient_steps": 5,
+            "model_batch_size": 4, "model_max_windows": 50, "branches_per_step": 2, "imagined_buffer_steps": 20,
+            "world_model_kwargs": {"conv_width": 8, "hidden_size": 32, "hamiltonian_sizes": (32, 32)},
+        },
+    )  # fmt: skip
+    summary = rl.run_one("pendulum", "pixel_achgn", 0, preset, tmp_path)
+    assert summary["preset"]["frame_size"] == 16 and summary["world_model_failures"] == 0
+    error = summary["world_model_replay_mae"]
+    # The window's seed frames are given, not predicted: the first predicted frame has an error of its own.
+    assert error is not None and 0.0 < error["one_step"] <= 1.0 and 0.0 < error["mean_1_to_32"] <= 1.0
+    path = rl.run_path(tmp_path, "pendulum", "pixel_achgn", 0)
+    with pytest.raises(ValueError, match="frame_size"):
+        rl.check_finished_run(path, replace(preset, frame_size=None), "pendulum")

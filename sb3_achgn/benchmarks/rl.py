@@ -118,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--learning-starts", type=int)
     parser.add_argument("--max-episode-steps", type=int)
     parser.add_argument(
+        "--frame-size", type=int, help="observe the systems through 3 stacked frames of this many pixels (CnnPolicy)"
+    )
+    parser.add_argument(
         "--sac-kwargs", nargs="+", metavar="KEY=VALUE",
         help="agent keywords for every algorithm (SAC, CrossQ, TQC), e.g. gradient_steps=10 "
         "'policy_kwargs={\"net_arch\": [256, 256]}'",
@@ -178,7 +181,7 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
         changes["algos"] = tuple(split_top_level(args.algos))
     if args.seeds:
         changes["seeds"] = tuple(int(seed) for seed in split_top_level(args.seeds))
-    for name in ("timesteps", "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps"):
+    for name in ("timesteps", "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "frame_size"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     if args.timesteps is not None or args.system_timesteps:

@@ -12,6 +12,7 @@ from sb3_achgn.envs.systems import SYSTEMS
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
 from sb3_achgn.utils.cli import parse_assignments
 from sb3_achgn.world_models import WORLD_MODELS
+from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS
 
 #: Return thresholds for "steps to threshold" (override with ``--threshold system=value``), by short name or id.
 THRESHOLDS: dict[str, float] = {key: value for key, value in RETURN_THRESHOLDS.items() if "/" not in key}
@@ -54,6 +55,10 @@ class RLPreset:
     """ACHGNDreamer keywords for every ``dreamer:<model>`` algorithm."""
     system_timesteps: dict[str, int] = field(default_factory=dict)
     """Per-system budgets that replace ``timesteps`` (every algorithm of a system gets the same)."""
+    frame_size: int | None = None
+    """Observe the systems through stacks of 3 rendered frames of this size (``make_pixel_env``): every agent then
+    runs SB3's ``CnnPolicy`` with :class:`~sb3_achgn.dyna.pixels.PixelFeatures`, and the Dyna a pixel world model
+    (``pixel_achgn``, ...). None: state observations."""
 
     def steps_for(self, system: str) -> int:
         """The environment steps of each run on ``system``."""
@@ -63,9 +68,10 @@ class RLPreset:
 #: The preset fields that shape one run besides its budget (recorded in its JSON; a resume must match them).
 RUN_SETTINGS = (
     "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "sac_kwargs", "dyna_kwargs", "dreamer_kwargs",
+    "frame_size",
 )  # fmt: skip
 #: Settings added after runs were first recorded, with the value that those runs had.
-LATER_SETTINGS: dict[str, Any] = {"dreamer_kwargs": {}}
+LATER_SETTINGS: dict[str, Any] = {"dreamer_kwargs": {}, "frame_size": None}
 
 
 PRESETS: dict[str, RLPreset] = {
@@ -88,6 +94,18 @@ PRESETS: dict[str, RLPreset] = {
     "paper": RLPreset(
         systems=tuple(SYSTEMS), algos=("sac", *DYNA_MODELS), seeds=(0, 1, 2, 3, 4), timesteps=250_000,
         eval_freq=5000, eval_episodes=10,
+    ),
+    # The pendulum seen through 32 x 32 frames (3 stacked): SAC against ACHGNDyna with the pixel AC-HGN, both at 1
+    # update per step on batches of 64 (a CPU update of the CNNs costs about 50 ms). The pixel model is refit
+    # every 1000 steps for at most 500 steps of 16 windows (its gradient step costs about 60 ms), on at most 2000
+    # windows (float frames: 170 MB); 10 branches per step, since every imagined transition is a 9-kB stack.
+    "pixels-cpu": RLPreset(
+        systems=("pendulum",), algos=("sac", "pixel_achgn"), seeds=(0, 1, 2), timesteps=20_000, eval_freq=2500,
+        eval_episodes=3, frame_size=32, sac_kwargs={"batch_size": 64, "buffer_size": 20_000},
+        dyna_kwargs={
+            "ensemble_size": 1, "n_elites": 1, "model_train_freq": 1000, "model_gradient_steps": 500,
+            "model_batch_size": 16, "model_max_windows": 2000, "branches_per_step": 10, "imagined_buffer_steps": 250,
+        },
     ),
 }  # fmt: skip
 
@@ -113,10 +131,11 @@ def split_algo(name: str) -> tuple[str, str | None]:
     if not sep and base not in BASE_AGENTS:
         base, world = "sac", name
     known = base in BASE_AGENTS or (base == DREAMER and world)
-    if not known or (world and world not in WORLD_MODELS) or (sep and not world):
+    if not known or (world and world not in {**WORLD_MODELS, **PIXEL_WORLD_MODELS}) or (sep and not world):
         raise ValueError(
-            f"unknown algorithm {name!r}: use {', '.join(BASE_AGENTS)}, a world-model name ({', '.join(WORLD_MODELS)})"
-            " for ACHGNDyna, crossq:<world model> / tqc:<world model>, or dreamer:<world model> for ACHGNDreamer"
+            f"unknown algorithm {name!r}: use {', '.join(BASE_AGENTS)}, a world-model name ({', '.join(WORLD_MODELS)};"
+            f" on frames {', '.join(PIXEL_WORLD_MODELS)}) for ACHGNDyna, crossq:<world model> / tqc:<world model>, or"
+            " dreamer:<world model> for ACHGNDreamer"
         )
     return base, world or None
 

@@ -49,14 +49,21 @@ def run_one(
     from stable_baselines3.common.evaluation import evaluate_policy
 
     from sb3_achgn import dyna as dyna_agents
+    from sb3_achgn.data import make_pixel_env
     from sb3_achgn.dreamer import ACHGNDreamer
+    from sb3_achgn.dyna.pixels import PixelFeatures
 
     th.set_num_threads(torch_threads)
     env_id = resolve_env_id(system)
     name, extra = parse_algo(algo)  # parsed anew: SB3 may write into it
     env_kwargs = {} if preset.max_episode_steps is None else {"max_episode_steps": preset.max_episode_steps}
-    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
-    eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs)
+    policy, policy_defaults, maker = "MlpPolicy", {}, env_id
+    if preset.frame_size is not None:  # the seven systems through rendered frames, SAC's CNN on 32-pixel stacks
+        maker, env_kwargs = make_pixel_env, {"name": env_id, "frame_size": preset.frame_size, **env_kwargs}
+        policy, policy_defaults = "CnnPolicy", {"features_extractor_class": PixelFeatures}
+        th.set_flush_denormal(True)  # the pixel models' convolutions run 4.7x slower on denormal floats on a CPU
+    env = make_vec_env(maker, n_envs=1, seed=seed, env_kwargs=env_kwargs)
+    eval_env = make_vec_env(maker, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs)
     # SAC's updates per step are the same for every algorithm (SB3's 1 unless the preset or a bracket says), so
     # that ACHGNDyna's own default of 10 does not stand in for the model's contribution.
     # Deep copies: SB3 writes into the dicts it is given (``policy_kwargs["use_sde"]``), and this run's JSON
@@ -65,17 +72,19 @@ def run_one(
         "learning_starts": preset.learning_starts, "gradient_steps": 1, **copy.deepcopy(preset.sac_kwargs),
         "seed": seed,
     }  # fmt: skip
+    if policy_defaults:
+        kwargs["policy_kwargs"] = {**policy_defaults, **kwargs.get("policy_kwargs", {})}
     base, world = split_algo(name)
     if world is None:
         agent = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[base]
-        model = agent("MlpPolicy", env, device="cpu", **{**kwargs, **extra})
+        model = agent(policy, env, device="cpu", **{**kwargs, **extra})
     elif base == DREAMER:  # its model's first refit when its behaviour learning starts (its default)
         dreamer = copy.deepcopy(preset.dreamer_kwargs)
-        model = ACHGNDreamer("MlpPolicy", env, device="cpu", world_model=world, **{**kwargs, **dreamer, **extra})
+        model = ACHGNDreamer(policy, env, device="cpu", world_model=world, **{**kwargs, **dreamer, **extra})
     else:
         dyna = {"model_learning_starts": preset.learning_starts, **copy.deepcopy(preset.dyna_kwargs)}
         agent = getattr(dyna_agents, DYNA_AGENTS[base])
-        model = agent("MlpPolicy", env, device="cpu", world_model=world, **{**kwargs, **dyna, **extra})
+        model = agent(policy, env, device="cpu", world_model=world, **{**kwargs, **dyna, **extra})
 
     timesteps = preset.steps_for(system)
     rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)
@@ -136,7 +145,8 @@ def run_one_star(args: tuple[Any, ...]) -> dict[str, Any]:
 
 
 def replay_model_error(model: Any, seed: int, n_windows: int = 256, steps: int = 32) -> dict[str, float] | None:
-    """The final world model's open-loop MAE on windows of the agent's own replay buffer (1 step and 1..32)."""
+    """The final world model's open-loop MAE on windows of the agent's own replay buffer (1 step and 1..32; a pixel
+    model's in pixel values in [0, 1], predicted from its k seed frames)."""
     from sb3_achgn.dyna.windows import sample_buffer_windows
     from sb3_achgn.world_models import evaluate
 
@@ -144,8 +154,11 @@ def replay_model_error(model: Any, seed: int, n_windows: int = 256, steps: int =
         windows = sample_buffer_windows(model.replay_buffer, n_windows, steps, np.random.default_rng(seed))
     except ValueError:  # episodes shorter than the window
         return None
-    result = evaluate(model.world_model, windows)
-    return {"one_step": float(result.per_step[0]), "mean_1_to_32": float(result.mae)}
+    windows = model.model_windows(windows)  # a pixel model's frames from the buffer's stacks
+    per_step = evaluate(model.world_model, windows).per_step
+    # A pixel model's window starts with its k - 1 seed frames, given, not predicted: they are left out.
+    first = model.world_model.n_encoder_frames - 1 if model.pixel_model else 0
+    return {"one_step": float(per_step[first]), "mean_1_to_32": float(per_step[first:].mean())}
 
 
 def check_finished_run(path: Path, preset: RLPreset, system: str) -> None:

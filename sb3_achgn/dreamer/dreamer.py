@@ -30,6 +30,7 @@ from sb3_achgn.dreamer.policy import DreamerPolicy
 from sb3_achgn.dyna.keywords import check_integers
 from sb3_achgn.dyna.model_based import WorldModelMixin
 from sb3_achgn.world_models import WorldModel
+from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS
 
 
 @contextmanager
@@ -161,6 +162,12 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         model_learning_starts: int | None = None,
         **kwargs: Any,
     ) -> None:
+        if isinstance(world_model, str) and world_model in PIXEL_WORLD_MODELS:
+            raise ValueError(
+                f"ACHGNDreamer trains its actor through a state world model, not {world_model!r}: its actor and "
+                "critic are MLPs on state vectors. On frames use ACHGNDyna('CnnPolicy', make_pixel_env(...), "
+                f"world_model={world_model!r}, ensemble_size=1, n_elites=1)."
+            )
         super().__init__(
             policy, env, world_model=world_model, learning_starts=learning_starts, ensemble_size=ensemble_size,
             n_elites=n_elites, model_train_freq=model_train_freq, model_gradient_steps=model_gradient_steps,

@@ -5,6 +5,7 @@ from sb3_achgn.dyna.dyna import ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC
 from sb3_achgn.dyna.imagination import ImaginedRollout, MixedSampler, ModelEnv
 from sb3_achgn.dyna.keywords import horizon_at
 from sb3_achgn.dyna.mixin import DynaMixin
+from sb3_achgn.dyna.pixels import PixelFeatures, PixelModelEnv
 from sb3_achgn.dyna.windows import sample_buffer_windows, sample_refit_windows, valid_window_starts
 
 __all__ = [
@@ -15,6 +16,8 @@ __all__ = [
     "ImaginedRollout",
     "MixedSampler",
     "ModelEnv",
+    "PixelFeatures",
+    "PixelModelEnv",
     "WorldModelMismatchError",
     "horizon_at",
     "sample_buffer_windows",

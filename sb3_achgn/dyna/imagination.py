@@ -151,7 +151,7 @@ class ModelEnv:
             alive[keep] = done < 0.5
             if not alive.any():
                 break
-            obs = th.where(alive[:, None], next_obs, obs)
+            obs = th.where(alive.view(-1, *[1] * (obs.dim() - 1)), next_obs, obs)  # (B,) -> (B, 1, ...)
         columns = [th.cat(parts, 0) for parts in zip(*kept, strict=True)] if kept else self._empty(observations)
         return ImaginedRollout(
             *columns, n_branches=len(observations), dropped=dropped, uncertain=uncertain,
@@ -159,7 +159,7 @@ class ModelEnv:
         )  # fmt: skip
 
     def _empty(self, observations: th.Tensor) -> list[th.Tensor]:
-        obs = observations.new_zeros((0, observations.shape[-1]))
+        obs = observations.new_zeros((0, *observations.shape[1:]))
         none = observations.new_zeros(0)
         return [obs, observations.new_zeros((0, self.world_model.act_dim)), none, obs, none]
 

@@ -80,6 +80,11 @@ def check_model_keywords(agent: Any) -> None:
     check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
+    if agent.pixel_model and agent.ensemble_size > 1:
+        raise ValueError(
+            f"the pixel world models ({agent.world_model_name}) are single models, not ensembles: pass "
+            "ensemble_size=1, n_elites=1"
+        )
     if agent.world_model_class is not None and agent.ensemble_size > 1:
         raise ValueError(
             f"an ensemble is built from a registered world model name, not the class {agent.world_model_name}: "

@@ -15,6 +15,7 @@ from sb3_achgn.dyna.branching import BranchingMixin
 from sb3_achgn.dyna.imagination import MixedSampler, ModelEnv
 from sb3_achgn.dyna.keywords import HorizonSchedule, check_dyna_keywords, largest_horizon
 from sb3_achgn.dyna.model_based import WorldModelMixin
+from sb3_achgn.dyna.pixels import PixelModelEnv
 
 
 class DynaMixin(BranchingMixin, WorldModelMixin):
@@ -97,7 +98,8 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
             self.branches_per_step * self.imagined_buffer_steps * max_horizon, self.observation_space,
             self.action_space, device=self.device, n_envs=1, handle_timeout_termination=False,
         )  # fmt: skip
-        self.model_env = ModelEnv(
+        model_env = PixelModelEnv if self.pixel_model else ModelEnv
+        self.model_env = model_env(
             self.world_model, self._imagined_reward, self._imagined_done, self.clip_sigma, self._elite_generator
         )
 

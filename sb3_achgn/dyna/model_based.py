@@ -23,6 +23,7 @@ from sb3_achgn.data.dataset import Windows
 from sb3_achgn.dyna.archive import DynaArchiveMixin
 from sb3_achgn.dyna.imagination import RewardHead, TerminationHead, TransitionFn
 from sb3_achgn.dyna.keywords import check_model_keywords
+from sb3_achgn.dyna.pixels import LatentRewardHead, LatentTerminationHead, stack_latents
 from sb3_achgn.dyna.windows import sample_refit_windows
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
@@ -33,9 +34,11 @@ from sb3_achgn.world_models import (
     WorldModel,
     WorldModelEnsemble,
     WorldModelTrainer,
+    check_pixel_spaces,
     check_spaces,
     make_world_model,
 )
+from sb3_achgn.world_models.pixels import CHANNELS, PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
 
 SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")
 MODEL_MAX_HOLDOUT = 1000
@@ -104,11 +107,13 @@ class WorldModelMixin(DynaArchiveMixin):
     ) -> None:
         if isinstance(env, str):
             env = resolve_env_id(env)  # the seven systems' short names work here too
-        if env is not None:  # None when SB3's `load` rebuilds the agent: the spaces come from the archive
-            spaces_of = gym.make(env) if isinstance(env, str) else env
-            check_spaces(spaces_of.observation_space, spaces_of.action_space)
         self.world_model_name = world_model if isinstance(world_model, str) else world_model.__name__
         self.world_model_class = None if isinstance(world_model, str) else world_model
+        self.pixel_model = isinstance(world_model, str) and world_model in PIXEL_WORLD_MODELS
+        """Whether the world model sees frame stacks (sb3_achgn.dyna.pixels) rather than state vectors."""
+        if env is not None:  # None when SB3's `load` rebuilds the agent: the spaces come from the archive
+            spaces_of = gym.make(env) if isinstance(env, str) else env
+            self._check_agent_spaces(spaces_of.observation_space, spaces_of.action_space)
         self.world_model_kwargs = dict(world_model_kwargs or {})
         self.ensemble_size, self.n_elites = ensemble_size, n_elites
         self.model_train_freq, self.model_gradient_steps = model_train_freq, model_gradient_steps
@@ -147,6 +152,13 @@ class WorldModelMixin(DynaArchiveMixin):
         return frozenset(names - {"self", "policy", "env"})
 
     # -- set-up --------------------------------------------------------------------------------------------------
+    def _check_agent_spaces(self, observation_space: gym.Space, action_space: gym.Space) -> tuple[int, int]:
+        """``(obs_dim, act_dim)`` for the world model asked for: state vectors, or frame stacks for a pixel model."""
+        if self.pixel_model:
+            n_frames, size, act_dim = check_pixel_spaces(observation_space, action_space)
+            return n_frames * CHANNELS * size * size, act_dim
+        return check_spaces(observation_space, action_space)
+
     def _env_attr(self, name: str) -> Any:
         if self.env is None:
             return None
@@ -171,6 +183,11 @@ class WorldModelMixin(DynaArchiveMixin):
 
     def _build_world_model(self, setting: dict[str, Any], spec: PhysicsSpec | None) -> WorldModel:
         kwargs = self.world_model_kwargs
+        if self.pixel_model:  # the frame size and the frames stacked are the observation space's
+            n_frames, size, _ = check_pixel_spaces(self.observation_space, self.action_space)
+            where = {"system": spec} if spec is not None else {"act_dim": setting["act_dim"], "dt": setting["dt"]}
+            frames = {"frame_size": size, "n_encoder_frames": n_frames}
+            return make_pixel_world_model(self.world_model_name, **where, **{**kwargs, **frames})
         if self.world_model_class is not None:
             return self.world_model_class(
                 setting["obs_dim"], setting["act_dim"], setting["dt"], physics_spec=spec, **kwargs
@@ -187,25 +204,31 @@ class WorldModelMixin(DynaArchiveMixin):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        obs_dim, act_dim = check_spaces(self.observation_space, self.action_space)
+        obs_dim, act_dim = self._check_agent_spaces(self.observation_space, self.action_space)
         if self._model_setting is None:  # a new agent; `load` restores the saved setting before calling this
             self._model_setting = self._read_model_setting(obs_dim, act_dim)
         setting = self._model_setting
         spec = get_physics_spec(setting["system"]) if setting["system"] is not None else None
         self._physics_spec = spec
-        self._task = task_functions(setting["env_id"])
+        # The closed forms read state vectors: an agent on frames learns its rewards and terminations.
+        self._task = None if self.pixel_model else task_functions(setting["env_id"])
         self.world_model = self._build_world_model(setting, spec).to(self.device)
         self.world_model_trainer = WorldModelTrainer(
             self.world_model, gradient_steps=self.model_gradient_steps, batch_size=self.model_batch_size,
             learning_rate=self.model_learning_rate, eval_every=self.model_eval_every, patience=self.model_patience,
             progress_bar=False, device=str(self.device), seed=self.seed or 0,
         )  # fmt: skip
-        self.reward_head = RewardHead(obs_dim, act_dim).to(self.device)
-        self.termination_head = TerminationHead(obs_dim).to(self.device)
+        if self.pixel_model:  # heads on the latent states of the frame stacks
+            latent_size = 2 * self.world_model.latent_dim
+            self.reward_head = LatentRewardHead(latent_size, act_dim).to(self.device)
+            self.termination_head = LatentTerminationHead(latent_size).to(self.device)
+        else:
+            self.reward_head = RewardHead(obs_dim, act_dim).to(self.device)
+            self.termination_head = TerminationHead(obs_dim).to(self.device)
         self.heads_optimizer = th.optim.Adam(
             [*self.reward_head.parameters(), *self.termination_head.parameters()], lr=1e-3
         )
-        if spec is not None:
+        if spec is not None and not self.pixel_model:
             self.reward_source = "env"
         elif self.reward_fn is not None:
             self.reward_source = "reward_fn"
@@ -296,10 +319,18 @@ class WorldModelMixin(DynaArchiveMixin):
 
     def refit_windows(self, rng: np.random.Generator) -> tuple[Windows, Windows]:
         """A refit's ``(train, holdout)`` windows cut from the replay buffer (:func:`sample_refit_windows`)."""
-        return sample_refit_windows(
+        train, holdout = sample_refit_windows(
             self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
             max_holdout=MODEL_MAX_HOLDOUT, rng=rng,
         )  # fmt: skip
+        return self.model_windows(train), self.model_windows(holdout)
+
+    def model_windows(self, windows: Windows) -> Windows:
+        """Windows cut from the replay buffer as the world model reads them: unchanged for a state model; for a
+        pixel model, frame stacks to its frame windows (:func:`~sb3_achgn.world_models.pixels.stack_windows`)."""
+        if self.pixel_model:
+            return stack_windows(windows, self.world_model.n_encoder_frames)
+        return windows
 
     def _train_heads(self, steps: int) -> None:
         """The learned reward and termination heads on real transitions, where they are used."""
@@ -310,6 +341,8 @@ class WorldModelMixin(DynaArchiveMixin):
             # Raw (unnormalized) transitions, as the world model sees them; dones exclude timeouts.
             batch = self.replay_buffer.sample(256)
             obs, act, next_obs = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
+            if self.pixel_model:  # (256, 3k, S, S) stacks -> (256, 2n) latent states
+                obs, next_obs = stack_latents(self.world_model, obs), stack_latents(self.world_model, next_obs)
             loss = th.zeros((), device=self.device)
             if learn_reward:
                 loss = loss + F.mse_loss(self.reward_head(obs, act, next_obs), batch.rewards.flatten().float())
@@ -329,6 +362,8 @@ class WorldModelMixin(DynaArchiveMixin):
 
     def _imagined_reward(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         if self.reward_source == "learned":
+            if self.pixel_model:
+                obs, next_obs = stack_latents(self.world_model, obs), stack_latents(self.world_model, next_obs)
             return self.reward_head(obs.float(), action.float(), next_obs.float())
         env_action = self._to_env_action(action)
         if self.reward_source == "env":
@@ -342,5 +377,7 @@ class WorldModelMixin(DynaArchiveMixin):
             function = self.termination_fn if source == "termination_fn" else self._task.termination
             return th.as_tensor(function(obs, self._to_env_action(action), next_obs), dtype=th.float32)
         if source == "learned":
+            if self.pixel_model:
+                next_obs = stack_latents(self.world_model, next_obs)
             return (self.termination_head(next_obs.float()) > 0).float()
         return th.zeros(len(obs), device=obs.device)

@@ -74,7 +74,9 @@ def _gather(buffer: ReplayBuffer, ages: np.ndarray, envs: np.ndarray, steps: int
     observations = np.concatenate([first[:, None], following], axis=1)
     actions = buffer.actions[index, column]
     rewards = buffer.rewards[index, column]
-    return Windows(observations.astype(np.float64), actions.astype(np.float32), rewards.astype(np.float64))
+    if observations.dtype != np.uint8:  # frame stacks stay uint8 (a pixel model's windows are converted later)
+        observations = observations.astype(np.float64)
+    return Windows(observations, actions.astype(np.float32), rewards.astype(np.float64))
 
 
 def sample_refit_windows(

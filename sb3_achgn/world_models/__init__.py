@@ -21,7 +21,7 @@ from sb3_achgn.world_models.registry import (
     WorldModelUnavailableError,
     make_world_model,
 )
-from sb3_achgn.world_models.spaces import UnsupportedSpaceError, check_spaces
+from sb3_achgn.world_models.spaces import UnsupportedSpaceError, check_pixel_spaces, check_spaces
 from sb3_achgn.world_models.training import (
     RefitResult,
     TrainerConfig,
@@ -57,6 +57,7 @@ __all__ = [
     "WorldModelTrainer",
     "WorldModelUnavailableError",
     "autograd_input_gradient",
+    "check_pixel_spaces",
     "check_spaces",
     "euler_step",
     "evaluate",

@@ -77,7 +77,45 @@ def observations_to_frames(observations: np.ndarray, frame_size: int) -> np.ndar
     return np.round(frames * 255.0).astype(np.uint8)
 
 
-def _conv_widths(frame_size: int, width: int) -> list[int]:
+def stacks_to_frames(stacks: th.Tensor) -> th.Tensor:
+    """Frame stacks as SB3 stores them, ``(..., 3k, S, S)`` in 0..255 channels first (oldest frame first), ->
+    the pixel models' frames ``(..., k, S * S * 3)`` in [0, 1]."""
+    *batch, channels, size, _ = stacks.shape
+    # (..., 3k, S, S) -> (..., k, 3, S, S) -> (..., k, S, S, 3) -> (..., k, S * S * 3)
+    frames = stacks.reshape(*batch, channels // CHANNELS, CHANNELS, size, size).movedim(-3, -1)
+    return frames.flatten(-3).float() / 255.0
+
+
+def frames_to_stack_channels(frames: th.Tensor, frame_size: int) -> th.Tensor:
+    """Observations ``(..., S * S * 3)`` in [0, 1] -> one frame of a stack ``(..., 3, S, S)`` in 0..255, rounded as
+    the uint8 frames of the environment are (the inverse of :func:`stacks_to_frames` for one frame)."""
+    images = frames.clamp(0.0, 1.0).unflatten(-1, (frame_size, frame_size, CHANNELS)).movedim(-1, -3)
+    return (images * 255.0).round()
+
+
+def stack_windows(windows: Windows, n_frames: int) -> Windows:
+    """Windows of frame stacks ``(W, T + 1, 3k, S, S)`` (cut from a replay buffer) -> the pixel models' windows.
+
+    A stack at t holds the frames t - k + 1 .. t, so the k frames of the first stack and the newest frame of each
+    later one are the window's frames ``(W, k + T, S * S * 3)``. The k - 1 actions within the seed are not in the
+    window; the models do not read them (``rollout`` and ``loss`` start acting at entry k - 1), so they are zeros,
+    and so are the seed's rewards.
+    """
+    stacks = th.as_tensor(windows.observations)
+    if stacks.ndim != 5 or stacks.shape[2] != n_frames * CHANNELS:
+        raise ValueError(
+            f"expected windows of {n_frames}-frame stacks (W, T + 1, {3 * n_frames}, S, S), got {tuple(stacks.shape)}"
+        )
+    first = stacks_to_frames(stacks[:, 0])  # (W, k, S * S * 3)
+    newest = stacks_to_frames(stacks[:, 1:, -CHANNELS:])[:, :, 0]  # (W, T, S * S * 3)
+    observations = th.cat([first, newest], 1).numpy()
+    seed_actions = np.zeros((len(windows), n_frames - 1, windows.actions.shape[-1]), dtype=windows.actions.dtype)
+    seed_rewards = np.zeros((len(windows), n_frames - 1), dtype=windows.rewards.dtype)
+    actions = np.concatenate([seed_actions, windows.actions], 1)
+    return Windows(observations, actions, np.concatenate([seed_rewards, windows.rewards], 1))
+
+
+def conv_widths(frame_size: int, width: int) -> list[int]:
     """Channels of the stride-2 convolutions that take ``frame_size`` down to 4 x 4 pixels."""
     if frame_size < 8 or frame_size & (frame_size - 1):
         raise ValueError(f"frame_size must be a power of two and at least 8 (32 or 64), got {frame_size}")
@@ -93,7 +131,7 @@ class ConvEncoder(nn.Module):
         self.frame_size, self.n_frames = frame_size, n_frames
         layers: list[nn.Module] = []
         channels = n_frames * CHANNELS
-        for out_channels in _conv_widths(frame_size, width):
+        for out_channels in conv_widths(frame_size, width):
             layers += [nn.Conv2d(channels, out_channels, 4, stride=2, padding=1), nn.SiLU()]
             channels = out_channels
         self.convolutions = nn.Sequential(*layers)
@@ -117,7 +155,7 @@ class ConvDecoder(nn.Module):
     def __init__(self, frame_size: int, in_dim: int, width: int, hidden_size: int) -> None:
         super().__init__()
         self.frame_size = frame_size
-        widths = _conv_widths(frame_size, width)[::-1]  # (.., 2w, w): mirrors the encoder
+        widths = conv_widths(frame_size, width)[::-1]  # (.., 2w, w): mirrors the encoder
         self.start_channels = widths[0]
         self.head = nn.Sequential(mlp(in_dim, widths[0] * 16, (hidden_size,), "silu"), nn.SiLU())
         layers: list[nn.Module] = []
@@ -186,7 +224,7 @@ class PixelWorldModel(WorldModel):
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
         if n_encoder_frames < 1:
             raise ValueError(f"n_encoder_frames must be at least 1, got {n_encoder_frames}")
-        _conv_widths(frame_size, conv_width)  # checks frame_size
+        conv_widths(frame_size, conv_width)  # checks frame_size
         super().__init__(frame_size**2 * CHANNELS, act_dim, dt, physics_spec, n_encoder_frames)
         self._record_config(
             frame_size=frame_size, n_encoder_frames=n_encoder_frames, latent_dim=latent_dim, dynamics=dynamics,
