@@ -23,7 +23,7 @@ from sb3_achgn.data.dataset import Windows
 from sb3_achgn.dyna.archive import DynaArchiveMixin
 from sb3_achgn.dyna.imagination import RewardHead, TerminationHead, TransitionFn
 from sb3_achgn.dyna.keywords import check_model_keywords
-from sb3_achgn.dyna.pixels import LatentRewardHead, LatentTerminationHead, stack_latents
+from sb3_achgn.dyna.pixels import stack_latents
 from sb3_achgn.dyna.windows import sample_refit_windows
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
@@ -218,13 +218,10 @@ class WorldModelMixin(DynaArchiveMixin):
             learning_rate=self.model_learning_rate, eval_every=self.model_eval_every, patience=self.model_patience,
             progress_bar=False, device=str(self.device), seed=self.seed or 0,
         )  # fmt: skip
-        if self.pixel_model:  # heads on the latent states of the frame stacks
-            latent_size = 2 * self.world_model.latent_dim
-            self.reward_head = LatentRewardHead(latent_size, act_dim).to(self.device)
-            self.termination_head = LatentTerminationHead(latent_size).to(self.device)
-        else:
-            self.reward_head = RewardHead(obs_dim, act_dim).to(self.device)
-            self.termination_head = TerminationHead(obs_dim).to(self.device)
+        # A pixel model's heads read the latent states of the frame stacks (stack_latents), not the stacks.
+        head_inputs = 2 * self.world_model.latent_dim if self.pixel_model else obs_dim
+        self.reward_head = RewardHead(head_inputs, act_dim).to(self.device)
+        self.termination_head = TerminationHead(head_inputs).to(self.device)
         self.heads_optimizer = th.optim.Adam(
             [*self.reward_head.parameters(), *self.termination_head.parameters()], lr=1e-3
         )

@@ -10,8 +10,9 @@ pixel world model (``world_model="pixel_achgn"``, ``"pixel_hgn"``, ``"pixel_dnn"
   action, the next frame is decoded and replaces the oldest one. Imagined transitions are stacks like real ones, so
   SAC's ``CnnPolicy`` (with :class:`PixelFeatures` for 32-pixel frames) trains on both unchanged;
 - the seven systems' reward is a function of the state, which a frame stack does not give, so imagined rewards
-  (and terminations, where an episode can end) come from heads learned on the world model's latent states
-  (:class:`LatentRewardHead`).
+  (and terminations, where an episode can end) come from the learned heads
+  (:class:`~sb3_achgn.dyna.imagination.RewardHead`, :class:`~sb3_achgn.dyna.imagination.TerminationHead`) on the
+  world model's latent states (:func:`stack_latents`).
 
 Why SAC's own CNN on stacks, and not an actor on the world model's latent: the latent moves at every refit, which
 would change the actor's and critics' inputs under them; and the agent stays the SAC that the model-free baseline
@@ -26,7 +27,6 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from sb3_achgn.dyna.imagination import ModelEnv
-from sb3_achgn.world_models.networks import mlp
 from sb3_achgn.world_models.pixels import (
     CHANNELS,
     PixelWorldModel,
@@ -83,28 +83,6 @@ class PixelModelEnv(ModelEnv):
 
     def _in_bounds(self, next_observations: th.Tensor) -> th.Tensor:
         return th.isfinite(next_observations).flatten(1).all(-1)
-
-
-class LatentRewardHead(nn.Module):
-    """r(s, a, s') on the pixel world model's latent states ``(B, 2n)`` (the encoder's means, not trained here)."""
-
-    def __init__(self, latent_dim: int, act_dim: int, hidden_sizes: tuple[int, ...] = (128, 128)) -> None:
-        super().__init__()
-        self.net = mlp(2 * latent_dim + act_dim, 1, hidden_sizes, "silu")
-
-    def forward(self, latent: th.Tensor, action: th.Tensor, next_latent: th.Tensor) -> th.Tensor:
-        return self.net(th.cat([latent, action, next_latent], -1)).squeeze(-1)
-
-
-class LatentTerminationHead(nn.Module):
-    """P(terminated | s') as a logit, on the pixel world model's latent state ``(B, 2n)``."""
-
-    def __init__(self, latent_dim: int, hidden_sizes: tuple[int, ...] = (128, 128)) -> None:
-        super().__init__()
-        self.net = mlp(latent_dim, 1, hidden_sizes, "silu")
-
-    def forward(self, next_latent: th.Tensor) -> th.Tensor:
-        return self.net(next_latent).squeeze(-1)
 
 
 @th.no_grad()
