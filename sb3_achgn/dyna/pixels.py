@@ -76,7 +76,7 @@ class PixelModelEnv(ModelEnv):
     def predict(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, None]:
         model = self.world_model
         stacks = observations.to(model.act_mean)
-        latent = model.encode(stacks_to_frames(stacks))  # (B, 3k, S, S) -> (B, k, S * S * 3) -> (B, 2n)
+        latent = stack_latents(model, stacks)  # (B, 3k, S, S) -> (B, 2n)
         frame = model.decode(model.step(latent, actions.to(latent)))  # (B, S * S * 3)
         newest = frames_to_stack_channels(frame, model.frame_size)  # (B, 3, S, S)
         return th.cat([stacks[:, CHANNELS:], newest], 1), None
