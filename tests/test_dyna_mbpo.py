@@ -166,6 +166,9 @@ def test_under_vecnormalize_the_actor_sees_normalized_observations():
         ("n_elites", 9, r"n_elites must be in \[1, ensemble_size=7\]"),
         ("real_ratio", 1.5, r"real_ratio must be in \[0, 1\]"),
         ("max_disagreement", 0.0, "max_disagreement must be positive"),
+        ("branch_starts", "everywhere", "branch_starts must be 'replay', 'whole_range'"),
+        ("branch_starts_fraction", 0.0, r"branch_starts_fraction must be in \(0, 1\]"),
+        ("branch_starts_fraction", 1.5, r"branch_starts_fraction must be in \(0, 1\]"),
     ],
 )
 def test_bad_keywords_are_refused_with_the_fix(keyword, value, message):
@@ -224,6 +227,48 @@ def test_disagreement_stops_branches():
     assert len(free) == 64 * 4 and len(stopped) == 0 and stopped.uncertain == 64
     model.max_disagreement = float(np.nanquantile(free.mean_disagreement, 0.5)) * 10
     assert 0 < len(model.imagine(64)) <= 64 * 4
+
+
+# -- where branches start --------------------------------------------------------------------------------------
+def test_whole_range_branches_start_at_drawn_states_of_the_system_and_at_replay_states():
+    model = agent("pendulum", world_model="dnn_residual", ensemble_size=2, n_elites=2, rollout_horizon=1,
+                  branch_starts="whole_range", branch_starts_fraction=0.25, clip_sigma=1e9)  # fmt: skip
+    model.learn(250)
+    starts = model.imagine(64).observations.numpy()
+    replay = model.replay_buffer.observations[: model.replay_buffer.size(), 0]
+    distance = np.abs(starts[:, None] - replay[None]).max(-1).min(-1)  # to the nearest row of the (float64) buffer
+    assert (distance[:48] < 1e-6).all() and (distance[48:] > 1e-3).all()  # 48 rows of the buffer, then 16 drawn
+    drawn = starts[48:]
+    # states of the pendulum (cos, sin, angular velocity) over the whole circle, not the buffer's near-rest ones
+    np.testing.assert_allclose(drawn[:, 0] ** 2 + drawn[:, 1] ** 2, 1.0, atol=1e-5)
+    assert drawn[:, 0].max() > 0.5 > replay[:, 0].max()  # some within 60 degrees of upright; the buffer has none
+    assert np.abs(drawn[:, 2]).max() <= model._physics_spec.typical_velocity[0]
+
+
+def test_a_branch_starts_function_gets_the_model_generator_and_its_states_are_used():
+    calls = []
+
+    def starts(n, rng):
+        calls.append((n, isinstance(rng, np.random.Generator)))
+        return np.tile(np.array([[1.0, 0.0, 0.5]], dtype=np.float32), (n, 1))  # upright, turning
+
+    model = agent("pendulum", world_model="dnn_residual", ensemble_size=2, n_elites=2, rollout_horizon=1,
+                  branch_starts=starts, branch_starts_fraction=0.5, clip_sigma=1e9)  # fmt: skip
+    model.learn(250)
+    calls.clear()
+    observations = model.imagine(10).observations.numpy()
+    assert calls == [(5, True)]
+    np.testing.assert_array_equal(observations[5:], np.tile([1.0, 0.0, 0.5], (5, 1)))
+
+
+def test_branch_starts_that_cannot_work_are_refused_with_the_fix():
+    with pytest.raises(ValueError, match="Pendulum-v1, not one of the seven systems: pass a function"):
+        agent("Pendulum-v1", world_model="dnn_residual", ensemble_size=1, n_elites=1, branch_starts="whole_range")
+    model = agent("pendulum", world_model="dnn_residual", ensemble_size=1, n_elites=1,
+                  branch_starts=lambda n, rng: np.zeros((n, 2)))  # fmt: skip
+    wrong_shape = r"must return 25 finite raw observations of shape \(25, 3\); it returned shape \(25, 2\)"
+    with pytest.raises(ValueError, match=wrong_shape):
+        model.learn(150)  # the first refresh, at the first refit (step 100): 50 branches, 25 of them drawn
 
 
 def test_refits_hold_out_the_newest_windows_and_cut_starts_once(monkeypatch):

@@ -21,6 +21,11 @@ BASE_AGENTS = {"sac": "SAC", "crossq": "CrossQ", "tqc": "TQC"}
 """The model-free agents, by their names here and their labels."""
 DYNA_AGENTS = {"sac": "ACHGNDyna", "crossq": "ACHGNDynaCrossQ", "tqc": "ACHGNDynaTQC"}
 """The Dyna class over each of them (sb3_achgn.dyna)."""
+ORACLE = "oracle"
+"""In the place of a world model (``oracle``, ``crossq:oracle``): the Dyna imagining through the true dynamics
+(:class:`sb3_achgn.dyna.oracle.TrueDynamicsModelEnv`), the bound on what any world model adds to that Dyna."""
+ORACLE_SETTINGS = {"world_model": "dnn_residual", "ensemble_size": 1, "n_elites": 1, "model_gradient_steps": 1}
+"""The oracle Dyna's world model: refit (a refit starts imagination) at the least cost, never predicted with."""
 DREAMER = "dreamer"
 """The family of ACHGNDreamer (sb3_achgn.dreamer): ``dreamer:<world model>``, which has no model-free base."""
 
@@ -131,11 +136,13 @@ def split_algo(name: str) -> tuple[str, str | None]:
     if not sep and base not in BASE_AGENTS:
         base, world = "sac", name
     known = base in BASE_AGENTS or (base == DREAMER and world)
-    if not known or (world and world not in {**WORLD_MODELS, **PIXEL_WORLD_MODELS}) or (sep and not world):
+    worlds = {**WORLD_MODELS, **PIXEL_WORLD_MODELS, **({} if base == DREAMER else {ORACLE: None})}
+    if not known or (world and world not in worlds) or (sep and not world):
         raise ValueError(
             f"unknown algorithm {name!r}: use {', '.join(BASE_AGENTS)}, a world-model name ({', '.join(WORLD_MODELS)};"
-            f" on frames {', '.join(PIXEL_WORLD_MODELS)}) for ACHGNDyna, crossq:<world model> / tqc:<world model>, or"
-            " dreamer:<world model> for ACHGNDreamer"
+            f" on frames {', '.join(PIXEL_WORLD_MODELS)}) for ACHGNDyna, crossq:<world model> / tqc:<world model>,"
+            f" dreamer:<world model> for ACHGNDreamer, or {ORACLE} (crossq:{ORACLE}, ...) for the Dyna imagining"
+            " through the true dynamics"
         )
     return base, world or None
 

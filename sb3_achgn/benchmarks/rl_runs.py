@@ -17,6 +17,8 @@ from sb3_achgn.benchmarks.rl_presets import (
     DREAMER,
     DYNA_AGENTS,
     LATER_SETTINGS,
+    ORACLE,
+    ORACLE_SETTINGS,
     RUN_SETTINGS,
     RLPreset,
     parse_algo,
@@ -51,6 +53,7 @@ def run_one(
     from sb3_achgn import dyna as dyna_agents
     from sb3_achgn.data import make_pixel_env
     from sb3_achgn.dreamer import ACHGNDreamer
+    from sb3_achgn.dyna.oracle import TrueDynamicsModelEnv
     from sb3_achgn.dyna.pixels import PixelFeatures
 
     th.set_num_threads(torch_threads)
@@ -84,7 +87,14 @@ def run_one(
     else:
         dyna = {"model_learning_starts": preset.learning_starts, **copy.deepcopy(preset.dyna_kwargs)}
         agent = getattr(dyna_agents, DYNA_AGENTS[base])
-        model = agent(policy, env, device="cpu", world_model=world, **{**kwargs, **dyna, **extra})
+        if world == ORACLE and preset.frame_size is not None:
+            raise ValueError(f"{algo}: the true dynamics step state vectors, not frames; drop --frame-size")
+        world_kwargs = dict(ORACLE_SETTINGS) if world == ORACLE else {"world_model": world}
+        model = agent(policy, env, device="cpu", **{**kwargs, **dyna, **world_kwargs, **extra})
+        if world == ORACLE:  # the same Dyna, its imagination through the simulator's own step
+            model.model_env = TrueDynamicsModelEnv(
+                env_id, model.world_model, model._imagined_reward, model._imagined_done, model._to_env_action
+            )
 
     timesteps = preset.steps_for(system)
     rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)
@@ -120,7 +130,7 @@ def run_one(
     recorder = Recorder()
     model.learn(timesteps, callback=recorder, progress_bar=progress)
     train_seconds = recorder.wall()
-    model_error = None if world is None else replay_model_error(model, seed)
+    model_error = None if world in (None, ORACLE) else replay_model_error(model, seed)
     path = run_path(output, system, algo, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_csv(pd.DataFrame(rows, columns=list(RUN_COLUMNS)), path.with_suffix(".csv"))

@@ -5,6 +5,7 @@ from sb3_achgn.dyna.dyna import ACHGNDyna, ACHGNDynaCrossQ, ACHGNDynaTQC
 from sb3_achgn.dyna.imagination import ImaginedRollout, MixedSampler, ModelEnv
 from sb3_achgn.dyna.keywords import horizon_at
 from sb3_achgn.dyna.mixin import DynaMixin
+from sb3_achgn.dyna.oracle import TrueDynamicsModelEnv, true_dynamics
 from sb3_achgn.dyna.pixels import PixelFeatures, PixelModelEnv
 from sb3_achgn.dyna.windows import sample_buffer_windows, sample_refit_windows, valid_window_starts
 
@@ -18,9 +19,11 @@ __all__ = [
     "ModelEnv",
     "PixelFeatures",
     "PixelModelEnv",
+    "TrueDynamicsModelEnv",
     "WorldModelMismatchError",
     "horizon_at",
     "sample_buffer_windows",
     "sample_refit_windows",
+    "true_dynamics",
     "valid_window_starts",
 ]

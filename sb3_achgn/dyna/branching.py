@@ -1,4 +1,4 @@
-"""Imagined branches from real states: the actor inside the model, imagined rewards and terminations, refreshes.
+"""Imagined branches from real (or drawn) states: the actor inside the model, imagined rewards, refreshes.
 
 :class:`BranchingMixin` is one part of :class:`sb3_achgn.dyna.mixin.DynaMixin` (MBPO's model rollouts, Janner et al.
 2019, Alg. 2); it uses the attributes the mixin sets up (``model_env``, ``imagined_buffer``, ``reward_source`` ...).
@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_achgn.data import sample_initial_states
 from sb3_achgn.dyna.imagination import ImaginedRollout, extend_buffer
 from sb3_achgn.dyna.keywords import horizon_at
 from sb3_achgn.world_models import WorldModelEnsemble
@@ -37,13 +38,45 @@ class BranchingMixin:
         return action
 
     def imagine(self, n_branches: int, horizon: int | None = None) -> ImaginedRollout:
-        """``n_branches`` imagined rollouts from real states of the replay buffer (not stored)."""
+        """``n_branches`` imagined rollouts (not stored) from where ``branch_starts`` says: real states of the replay
+        buffer, and (``"whole_range"`` or a function) a ``branch_starts_fraction`` of them from its draws, last."""
         horizon = horizon or horizon_at(self.rollout_horizon, self.num_timesteps, self._current_progress_remaining)
-        index = self._model_rng.integers(self.replay_buffer.size(), size=n_branches)
-        env_index = self._model_rng.integers(self.replay_buffer.n_envs, size=n_branches)
-        observations = self.replay_buffer.observations[index, env_index]  # (n_branches, obs_dim), raw
+        n_drawn = 0 if self.branch_starts == "replay" else round(self.branch_starts_fraction * n_branches)
+        index = self._model_rng.integers(self.replay_buffer.size(), size=n_branches - n_drawn)
+        env_index = self._model_rng.integers(self.replay_buffer.n_envs, size=n_branches - n_drawn)
+        observations = self.replay_buffer.observations[index, env_index]  # (n_branches - n_drawn, *obs_shape), raw
+        if n_drawn:
+            drawn = self._drawn_starts(n_drawn).astype(observations.dtype)
+            observations = np.concatenate([observations, drawn])
         obs = th.as_tensor(observations, device=self.device)
         return self.model_env.rollout(obs, self._imagination_policy, horizon, self.max_disagreement)
+
+    def _drawn_starts(self, n: int) -> np.ndarray:
+        """``n`` raw observations from ``branch_starts`` (not ``"replay"``), drawn with the agent's model generator."""
+        if self.branch_starts == "whole_range":
+            spec = self._physics_spec
+            qpos, qvel = sample_initial_states(spec.name, n, seed=int(self._model_rng.integers(2**31)))
+            return np.asarray(spec.generalized_to_obs(qpos, qvel))
+        drawn = np.asarray(self.branch_starts(n, self._model_rng))
+        expected = (n, *self.observation_space.shape)
+        if drawn.shape != expected or not np.all(np.isfinite(drawn)):
+            raise ValueError(
+                f"branch_starts({n}, rng) must return {n} finite raw observations of shape {expected}; it returned "
+                f"shape {drawn.shape}{'' if np.all(np.isfinite(drawn)) else ' with non-finite values'}"
+            )
+        return drawn
+
+    def _check_branch_starts(self) -> None:
+        """Refuse ``branch_starts="whole_range"`` where it has no meaning: not one of the seven systems, or frames."""
+        if self.branch_starts != "whole_range" or (self._physics_spec is not None and not self.pixel_model):
+            return
+        env_id = self._model_setting["env_id"] or "this env"
+        where = "frame stacks" if self.pixel_model else f"{env_id}, not one of the seven systems"
+        raise ValueError(
+            f"branch_starts='whole_range' draws state vectors of the seven systems (sb3_achgn.data."
+            f"sample_initial_states); this agent sees {where}: pass a function (n, rng) -> (n, *obs_shape) raw "
+            "observations, or branch_starts='replay'"
+        )
 
     def _rollout(self, n_branches: int) -> None:
         """Refresh the imagined buffer with ``n_branches`` new branches, in chunks that bound the memory."""

@@ -8,6 +8,14 @@ from typing import Any
 
 import numpy as np
 
+BRANCH_STARTS = ("replay", "whole_range")
+"""Where imagined branches may start (``branch_starts``): the replay buffer's real states only (MBPO), or also
+states drawn over the whole reachable range of one of the seven systems (:func:`sb3_achgn.data.sample_initial_states`).
+A function ``(n, rng) -> (n, *obs_shape)`` raw observations is the third choice."""
+
+BranchStarts = str | Callable[[int, np.random.Generator], Any]
+"""``"replay"``, ``"whole_range"`` or a function ``(n, rng) -> (n, *obs_shape)`` (see :data:`BRANCH_STARTS`)."""
+
 HorizonSchedule = int | Sequence[int] | Callable[[float], int]
 """An int; MBPO's ``[start, end, h_min, h_max]`` (h_min until ``start`` environment steps, then linear to h_max at
 ``end``); or a function of the remaining progress (1 -> 0), as SB3's schedules are."""
@@ -110,3 +118,15 @@ def check_dyna_keywords(agent: Any) -> None:
     if agent.max_disagreement is not None and not agent.max_disagreement > 0:
         raise ValueError(f"max_disagreement must be positive (or None: never stop), got {agent.max_disagreement}")
     check_horizon_schedule(agent.rollout_horizon)
+    starts = agent.branch_starts
+    if not (callable(starts) or (isinstance(starts, str) and starts in BRANCH_STARTS)):
+        raise ValueError(
+            f"branch_starts must be 'replay', 'whole_range' (the seven systems) or a function (n, rng) -> (n, "
+            f"*obs_shape) raw observations, got {starts!r}"
+        )
+    fraction = agent.branch_starts_fraction
+    if isinstance(fraction, bool) or not isinstance(fraction, int | float) or not 0.0 < fraction <= 1.0:
+        raise ValueError(
+            f"branch_starts_fraction must be in (0, 1]: the share of branches that start at branch_starts' states "
+            f"rather than replay states; got {fraction!r}"
+        )

@@ -13,7 +13,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_achgn.dyna.branching import BranchingMixin
 from sb3_achgn.dyna.imagination import MixedSampler, ModelEnv
-from sb3_achgn.dyna.keywords import HorizonSchedule, check_dyna_keywords, largest_horizon
+from sb3_achgn.dyna.keywords import BranchStarts, HorizonSchedule, check_dyna_keywords, largest_horizon
 from sb3_achgn.dyna.model_based import WorldModelMixin
 from sb3_achgn.dyna.pixels import PixelModelEnv
 
@@ -65,6 +65,14 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
     :param imagined_buffer_steps: environment steps of imagined data retained (MBPO: one epoch, 1000).
     :param real_ratio: fraction of real transitions in each of the agent's batches.
     :param clip_sigma: imagined observations further than this many standard deviations of the real ones are dropped.
+    :param branch_starts: where branches start: ``"replay"``, real states of the replay buffer (MBPO);
+        ``"whole_range"``, a ``branch_starts_fraction`` of them at states drawn over the whole reachable range of
+        one of the seven systems (every angle on the circle, velocities over the system's typical range:
+        :func:`sb3_achgn.data.sample_initial_states`), the rest at replay states; or a function ``(n, rng) ->
+        (n, *obs_shape)`` of raw observations (``rng`` a numpy Generator), used the same way. States the agent has
+        not visited yet then get imagined transitions and rewards (docs/dyna.md, "Branches from states not
+        visited"); raise ``clip_sigma`` with them, since it drops predictions far from the real data.
+    :param branch_starts_fraction: the share of branches that start at ``branch_starts``' states (not ``"replay"``).
     :param kwargs: the world-model keywords, then the base agent's (SAC's, CrossQ's, TQC's), unchanged.
     """
 
@@ -80,8 +88,11 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         imagined_buffer_steps: int = 1000,
         real_ratio: float = 0.5,
         clip_sigma: float = 10.0,
+        branch_starts: BranchStarts = "replay",
+        branch_starts_fraction: float = 0.5,
         **kwargs: Any,
     ) -> None:
+        self.branch_starts, self.branch_starts_fraction = branch_starts, branch_starts_fraction
         self.rollout_freq, self.branches_per_step = rollout_freq, branches_per_step
         self.rollout_horizon, self.max_disagreement = rollout_horizon, max_disagreement
         self.imagined_buffer_steps, self.real_ratio, self.clip_sigma = imagined_buffer_steps, real_ratio, clip_sigma
@@ -93,6 +104,7 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
 
     def _setup_model(self) -> None:
         super()._setup_model()  # the agent's, then the world model's (WorldModelMixin)
+        self._check_branch_starts()
         max_horizon = largest_horizon(self.rollout_horizon)
         self.imagined_buffer = ReplayBuffer(
             self.branches_per_step * self.imagined_buffer_steps * max_horizon, self.observation_space,
