@@ -155,6 +155,18 @@ def _checked_actions(actions: np.ndarray | None, n: int, length: int, act_dim: i
     return np.clip(actions, -1.0, 1.0)
 
 
+def physics_state_layout(model: mujoco.MjModel) -> tuple[int, slice, slice]:
+    """The size of MuJoCo's full physics state vector (``mjSTATE_FULLPHYSICS``, what ``mujoco.rollout`` takes and
+    returns) and where qpos and qvel lie in it (time comes first)."""
+    qpos_start = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
+    qvel_start = qpos_start + model.nq
+    return (
+        mujoco.mj_stateSize(model, _STATE_SPEC),
+        slice(qpos_start, qvel_start),
+        slice(qvel_start, qvel_start + model.nv),
+    )
+
+
 def generate_trajectories(
     system: str,
     n_trajectories: int,
@@ -205,10 +217,7 @@ def generate_trajectories(
     n_threads = n_threads or os.cpu_count() or 1
     thread_data = [mujoco.MjData(model) for _ in range(n_threads)]
 
-    # Offsets of qpos and qvel in MuJoCo's full physics state vector (time comes first).
-    nstate = mujoco.mj_stateSize(model, _STATE_SPEC)
-    qpos_start = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
-    qvel_start = qpos_start + model.nq
+    nstate, qpos_slice, qvel_slice = physics_state_layout(model)
     initial = np.empty((n_trajectories, nstate))
     data = env.data
     for i in range(n_trajectories):
@@ -224,9 +233,7 @@ def generate_trajectories(
             stop = min(start + chunk_size, n_trajectories)
             state, _ = pool.rollout(model, thread_data, initial[start:stop], control[start:stop], nstep=length)
             # (chunk, L, nstate) -> qpos (chunk, L, nq), qvel (chunk, L, nv)
-            observations[start:stop, 1:] = spec.generalized_to_obs(
-                state[..., qpos_start:qvel_start], state[..., qvel_start : qvel_start + model.nv]
-            )
+            observations[start:stop, 1:] = spec.generalized_to_obs(state[..., qpos_slice], state[..., qvel_slice])
     rewards = spec.reward(observations[:, :-1], actions, observations[:, 1:])
     frames = None
     if render is not None:

@@ -59,10 +59,11 @@ class BranchingMixin:
             return np.asarray(spec.generalized_to_obs(qpos, qvel))
         drawn = np.asarray(self.branch_starts(n, self._model_rng))
         expected = (n, *self.observation_space.shape)
-        if drawn.shape != expected or not np.all(np.isfinite(drawn)):
+        finite = bool(np.all(np.isfinite(drawn)))
+        if drawn.shape != expected or not finite:
             raise ValueError(
                 f"branch_starts({n}, rng) must return {n} finite raw observations of shape {expected}; it returned "
-                f"shape {drawn.shape}{'' if np.all(np.isfinite(drawn)) else ' with non-finite values'}"
+                f"shape {drawn.shape}{'' if finite else ' with non-finite values'}"
             )
         return drawn
 

@@ -15,8 +15,10 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 import torch as th
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from mujoco import rollout
 
+from sb3_achgn.data.generate import physics_state_layout
 from sb3_achgn.dyna.imagination import ModelEnv, TransitionFn
 from sb3_achgn.envs.control_env import ControlSystemEnv
 from sb3_achgn.envs.registration import resolve_env_id
@@ -25,19 +27,21 @@ from sb3_achgn.envs.systems import SYSTEMS
 StepFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(observations (B, obs_dim), actions in the env's units (B, act_dim)) -> next observations (B, obs_dim)``."""
 
-# gymnasium/envs/classic_control/pendulum.py: PendulumEnv's constants (g is its default keyword)
-_PENDULUM_V1 = {"g": 10.0, "m": 1.0, "l": 1.0, "dt": 0.05, "max_speed": 8.0, "max_torque": 2.0}
 
+def pendulum_v1_step() -> StepFn:
+    """``Pendulum-v1``'s step on batches (semi-implicit Euler, the speed and the torque clipped), with the constants of
+    Gymnasium's own ``PendulumEnv`` (g, m, l, dt, max_speed, max_torque)."""
+    c = PendulumEnv()
 
-def pendulum_v1_step(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """``Pendulum-v1``'s step on batches: semi-implicit Euler, the speed clipped to 8, the torque to 2."""
-    c = _PENDULUM_V1
-    theta, theta_dot = np.arctan2(observations[:, 1], observations[:, 0]), observations[:, 2]
-    u = np.clip(actions[:, 0], -c["max_torque"], c["max_torque"])
-    acceleration = 3.0 * c["g"] / (2.0 * c["l"]) * np.sin(theta) + 3.0 / (c["m"] * c["l"] ** 2) * u
-    new_theta_dot = np.clip(theta_dot + acceleration * c["dt"], -c["max_speed"], c["max_speed"])
-    new_theta = theta + new_theta_dot * c["dt"]
-    return np.stack([np.cos(new_theta), np.sin(new_theta), new_theta_dot], -1)
+    def step(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        theta, theta_dot = np.arctan2(observations[:, 1], observations[:, 0]), observations[:, 2]
+        u = np.clip(actions[:, 0], -c.max_torque, c.max_torque)
+        acceleration = 3.0 * c.g / (2.0 * c.l) * np.sin(theta) + 3.0 / (c.m * c.l**2) * u
+        new_theta_dot = np.clip(theta_dot + acceleration * c.dt, -c.max_speed, c.max_speed)
+        new_theta = theta + new_theta_dot * c.dt
+        return np.stack([np.cos(new_theta), np.sin(new_theta), new_theta_dot], -1)
+
+    return step
 
 
 def system_step(name: str) -> StepFn:
@@ -49,16 +53,15 @@ def system_step(name: str) -> StepFn:
     env = ControlSystemEnv(name)
     spec, model = env.physics_spec, env.model
     data = mujoco.MjData(model)
-    qpos_start = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
-    qvel_start = qpos_start + model.nq
+    nstate, qpos_slice, qvel_slice = physics_state_layout(model)
 
     def step(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         qpos, qvel = spec.obs_to_generalized(np.asarray(observations, dtype=np.float64))
-        initial = np.zeros((len(observations), mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
-        initial[:, qpos_start:qvel_start], initial[:, qvel_start : qvel_start + model.nv] = qpos, qvel
+        initial = np.zeros((len(observations), nstate))
+        initial[:, qpos_slice], initial[:, qvel_slice] = qpos, qvel
         control = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)[:, None]  # (B, nstep=1, nu)
         state, _ = rollout.rollout(model, data, initial, control, nstep=1)
-        return spec.generalized_to_obs(state[:, 0, qpos_start:qvel_start], state[:, 0, qvel_start:][:, : model.nv])
+        return spec.generalized_to_obs(state[:, 0, qpos_slice], state[:, 0, qvel_slice])
 
     return step
 
@@ -67,7 +70,7 @@ def true_dynamics(env: str) -> StepFn:
     """The exact step of ``env``: one of the seven systems (short name or id) or ``Pendulum-v1``."""
     env_id = resolve_env_id(env)
     if env_id == "Pendulum-v1":
-        return pendulum_v1_step
+        return pendulum_v1_step()
     for spec in SYSTEMS.values():
         if env_id == spec.env_id:
             return system_step(spec.name)
