@@ -12,9 +12,9 @@ import torch as th
 
 from sb3_achgn.benchmarks import replay
 from sb3_achgn.benchmarks.supervised_results import fmt
-from sb3_achgn.data import TrajectoryDataset
+from sb3_achgn.data import TrajectoryDataset, generate_trajectories
 from sb3_achgn.envs import get_physics_spec, make
-from sb3_achgn.world_models import load_world_model
+from sb3_achgn.world_models import load_world_model, predict
 
 MODELS = ["achgn", "achgn_paper", "dnn_residual"]
 # Two 200-step episodes of Pendulum-v1, SAC learning after 100 steps; 20 gradient steps per world model.
@@ -169,3 +169,61 @@ def test_parse_budgets():
     assert budgets == {"Pendulum-v1": 6000, "pendulum": 10000}
     with pytest.raises(ValueError, match="pendulum"):
         replay.parse_budgets("Pendulum-v1=6000", envs)
+
+
+@pytest.fixture(scope="module")
+def beyond(tmp_path_factory):
+    """A pendulum dataset from the env's resets (near rest), two models, and 8 whole-range test trajectories."""
+    folder = tmp_path_factory.mktemp("beyond")
+    generate_trajectories("pendulum", 4, 100, seed=0, n_threads=1).save(folder / "rest.npz")
+    argv = ["--dataset", str(folder / "rest.npz"), "--models", "lnn,dnn_residual", "--gradient-steps", "10"]
+    output = folder / "out"
+    return replay.main([*argv, "--whole-range-test", "8", "--no-progress", "--output", str(output)]), output
+
+
+def test_whole_range_rows_are_the_saved_models_on_the_whole_range_trajectories(beyond):
+    report, output = beyond
+    rows = read_csv(output / "whole_range.csv")
+    assert [(row["env"], row["model"]) for row in rows] == [("pendulum", "lnn"), ("pendulum", "dnn_residual")]
+    assert (output / "whole_range_error_per_step.png").stat().st_size > 0
+    # The same trajectories drawn again, predicted by the saved model: the row's figures
+    windows = generate_trajectories("pendulum", 8, 32, seed=0, initial_states="whole_range", n_threads=1).windows(32)
+    for row in rows:
+        model = load_world_model(output / "models" / f"pendulum_{row['model']}.pt")
+        predictions = predict(model, windows)
+        assert int(row["n_windows"]) == 8 and row["decoding"] == model.decoding
+        expected = np.abs(predictions[:, 1:] - windows.observations[:, 1:]).mean()
+        assert float(row["mae"]) == pytest.approx(expected, rel=1e-6)
+        one_step = np.abs(predictions[:, 1] - windows.observations[:, 1]).mean()
+        assert float(row["one_step_mae"]) == pytest.approx(one_step, rel=1e-6)
+    # The table puts each model's replay-test errors (its trained decoding) beside them
+    replayed = {row["model"]: row for row in report["rows"] if row["decoding"] == row["trained_decoding"]}
+    cells = {cell[1]: cell for cell in table_rows((output / "table.md").read_text()) if len(cell) == 7}
+    for row in rows:
+        theirs = replayed[row["model"]]
+        on_replay, on_whole_range = cells[row["model"]][5:]
+        assert on_replay == f"{fmt(theirs['mae'])} ± {fmt(theirs['ci95'], 2)}"
+        assert on_whole_range == f"{fmt(float(row['mae']))} ± {fmt(float(row['ci95']), 2)}"
+
+
+def test_energy_coverage_against_the_true_energies(beyond):
+    report, _ = beyond
+    coverage = report["energy_coverage"]["pendulum"]
+    train, _ = TrajectoryDataset.load(report["settings"]["dataset"][0]).split(0.3, 0)
+    angles = np.arctan2(train.observations[..., 1], train.observations[..., 0])
+    # The pendulum's closed form (system_energy's docstring): E = q_dot^2 / 2 + 9.8 cos q, -9.8 hanging at rest
+    energies = train.observations[..., 2] ** 2 / 2 + 9.8 * np.cos(angles)
+    assert coverage["train_energy_min"] == pytest.approx(energies.min(), abs=1e-6)
+    assert coverage["train_energy_max"] == pytest.approx(energies.max(), abs=1e-6)
+    assert coverage["train_energy_max"] < -9.0  # near rest, so almost every whole-range start lies above
+    starts = generate_trajectories("pendulum", 8, 32, seed=0, initial_states="whole_range", n_threads=1)
+    q0, v0 = np.arctan2(starts.observations[:, 0, 1], starts.observations[:, 0, 0]), starts.observations[:, 0, 2]
+    assert coverage["above"] == pytest.approx(np.mean(v0**2 / 2 + 9.8 * np.cos(q0) > energies.max()))
+
+
+def test_whole_range_test_is_off_for_envs_that_are_not_systems_and_refuses_negative_counts(smoke, capsys):
+    report, _ = smoke
+    assert report["whole_range_rows"] == [] and report["energy_coverage"] == {}
+    with pytest.raises(SystemExit):
+        replay.main([*TINY, "--whole-range-test", "-1"])
+    assert "--whole-range-test must be 0 (off) or a number of trajectories, got -1" in capsys.readouterr().err

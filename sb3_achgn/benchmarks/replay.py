@@ -11,13 +11,21 @@ episodes for a fixed number of gradient steps, then predicts the held-out 32-ste
 weights: training does not depend on it. Reported per env, model and decoding: the reconstruction error
 |d(e(x)) - x| alone, the 1-step error and the 32-step open-loop error, with 95% confidence intervals over windows.
 
+Beyond the replay data (``--whole-range-test N``, the seven systems only): the same trained models, with the
+decoding they were trained with, also predict N trajectories of 32 steps that start over the system's whole range
+(``generate_trajectories(..., initial_states="whole_range")``, uniform random actions). An agent's early episodes
+stay near where its env resets, so these are mostly states the model never saw: the error there says whether
+imagined branches from states not visited (ACHGNDyna's ``branch_starts="whole_range"``) can be right. The report
+gives the share of those start states whose true energy lies above every training state's.
+
 Actions are stored in the env's units (Pendulum-v1: [-2, 2]; the seven systems: [-1, 1]), not SAC's rescaled
 [-1, 1] that ACHGNDyna feeds its model. For these symmetric boxes the two differ by a constant factor, which the
 models' action normalization (mean and standard deviation of the training actions) removes.
 
 Outputs in ``--output``: ``<env>-sac<steps>-starts<learning_starts>-seed<seed>.npz`` (the dataset) and ``.json``
 (its settings and SAC's episode returns), ``results.csv``, ``per_step.csv``, ``table.md`` / ``table.json``,
-``error_per_step.png`` and the trained models under ``models/<env>_<model>.pt``.
+``error_per_step.png``, with ``--whole-range-test`` ``whole_range.csv`` and ``whole_range_error_per_step.png``,
+and the trained models under ``models/<env>_<model>.pt``.
 """
 
 from __future__ import annotations
@@ -39,8 +47,8 @@ from tqdm.auto import tqdm
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
 from sb3_achgn.benchmarks.protocol import parse_models
 from sb3_achgn.benchmarks.supervised_results import fmt
-from sb3_achgn.data import TrajectoryDataset, Windows
-from sb3_achgn.envs import make, resolve_env_id
+from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, system_energy
+from sb3_achgn.envs import get_physics_spec, make, resolve_env_id
 from sb3_achgn.envs.systems import find_system
 from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
@@ -153,6 +161,17 @@ def reconstruction_errors(model: WorldModel, windows: Windows) -> np.ndarray:
     return errors.reshape(observations.shape[:2]).mean(1).cpu().double().numpy()
 
 
+def prediction_row(model: WorldModel, test: Windows) -> tuple[dict[str, Any], np.ndarray]:
+    """The 1-step and the open-loop MAE of ``model`` (its current decoding) on the windows, with their 95 % CIs,
+    and its MAE per predicted step."""
+    predictions = predict(model, test)
+    result = score(predictions, test)
+    # (W, T + 1, obs_dim) -> the error of the first predicted step per window (W,)
+    one_step, one_step_ci = mean_ci95(np.abs(predictions[:, 1] - test.observations[:, 1]).mean(-1))
+    row = dict(one_step_mae=one_step, one_step_ci95=one_step_ci, mae=result.mae, ci95=result.ci95)
+    return {**row, "n_windows": result.n_windows}, result.per_step
+
+
 def decoding_rows(model: WorldModel, test: Windows) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
     """One row per decoding of the trained ``model`` on the test windows, and its MAE per predicted step."""
     trained_decoding = model.decoding
@@ -161,24 +180,9 @@ def decoding_rows(model: WorldModel, test: Windows) -> tuple[list[dict[str, Any]
     try:
         for decoding in DECODINGS:
             model.decoding = decoding
-            predictions = predict(model, test)
-            result = score(predictions, test)
-            # (W, T + 1, obs_dim) -> the error of the first predicted step per window (W,)
-            first = np.abs(predictions[:, 1] - test.observations[:, 1]).mean(-1)
-            one_step, one_step_ci = mean_ci95(first)
-            rows.append(
-                dict(
-                    decoding=decoding,
-                    reconstruction_mae=reconstruction,
-                    reconstruction_ci95=reconstruction_ci,
-                    one_step_mae=one_step,
-                    one_step_ci95=one_step_ci,
-                    mae=result.mae,
-                    ci95=result.ci95,
-                    n_windows=result.n_windows,
-                )
-            )
-            per_step[decoding] = result.per_step
+            row, per_step[decoding] = prediction_row(model, test)
+            reconstructed = dict(reconstruction_mae=reconstruction, reconstruction_ci95=reconstruction_ci)
+            rows.append({"decoding": decoding, **reconstructed, **row})
     finally:
         model.decoding = trained_decoding
     return rows, per_step
@@ -214,6 +218,22 @@ def train_world_model(name: str, env_name: str, train: Windows, args: argparse.N
     )
 
 
+def whole_range_test(system: str, n: int, seed: int) -> TrajectoryDataset:
+    """``n`` trajectories of 32 steps of one of the seven systems from states drawn over its whole range, under
+    uniform random actions (seeded)."""
+    return generate_trajectories(system, n, TEST_STEPS, seed=seed, initial_states="whole_range", n_threads=1)
+
+
+def energy_coverage(system: str, train: TrajectoryDataset, test: TrajectoryDataset) -> dict[str, float]:
+    """The range of the true energy over every training state, and the share of the test trajectories whose
+    start state lies above it."""
+    spec = get_physics_spec(system)
+    trained = system_energy(system, *spec.obs_to_generalized(train.observations))
+    starts = system_energy(system, *spec.obs_to_generalized(test.observations[:, 0]))
+    highest = float(trained.max())
+    return dict(train_energy_min=float(trained.min()), train_energy_max=highest, above=float(np.mean(starts > highest)))
+
+
 def parse_budgets(text: str, envs: list[str]) -> dict[str, int]:
     """``--sac-steps``: one number for every env, or ``ENV=STEPS`` entries, comma-separated, one per env."""
     if "=" not in text:
@@ -228,18 +248,22 @@ def parse_budgets(text: str, envs: list[str]) -> dict[str, int]:
     return {env: given[resolve_env_id(env)] for env in envs}
 
 
-def error_plot(per_step: dict[tuple[str, str, str], np.ndarray], path: Path) -> Path:
-    """One panel per env: MAE per predicted step, a colour per model, solid for delta and dashed for absolute."""
+def error_plot(
+    per_step: dict[tuple[str, str, str], np.ndarray], path: Path, styles: dict[str, str] | None = None
+) -> Path:
+    """One panel per env: MAE per predicted step, a colour per model and a line style per the key's third part
+    (``styles``; default solid for delta decoding and dashed for absolute)."""
+    styles = styles or {"delta": "-", "absolute": "--"}
     envs = list(dict.fromkeys(env for env, _, _ in per_step))
     models = list(dict.fromkeys(model for _, model, _ in per_step))
     figure, axes = subplots(1, len(envs), figsize=(4.6 * len(envs), 3.4), squeeze=False)
     colours = colormaps.get_cmap("tab10")
     for axis, env in zip(axes.flat, envs, strict=True):
         for i, model in enumerate(models):
-            for decoding, style in (("delta", "-"), ("absolute", "--")):
-                errors = per_step[env, model, decoding]
+            for kind, style in styles.items():
+                errors = per_step[env, model, kind]
                 steps = np.arange(1, len(errors) + 1)
-                axis.plot(steps, errors, style, color=colours(i % 10), label=f"{model}, {decoding}")
+                axis.plot(steps, errors, style, color=colours(i % 10), label=f"{model}, {kind}")
         axis.set_yscale("log")
         axis.set_title(env)
         axis.set_xlabel("predicted step")
@@ -281,6 +305,37 @@ def markdown_report(head: str, datasets: dict[str, dict[str, Any]], rows: list[d
     return "\n".join([head, "", data_table, errors_table, CI95]) + "\n"
 
 
+def beyond_report(
+    rows: list[dict[str, Any]], beyond: list[dict[str, Any]], coverage: dict[str, dict[str, float]], n: int
+) -> str:
+    """The table of the models' errors beyond the replay data beside their errors on its test episodes, with the
+    energy range of each env's training states."""
+    on_replay = {(row["env"], row["model"]): row for row in rows if row["decoding"] == row["trained_decoding"]}
+    cells = []
+    for row in beyond:
+        replayed = on_replay[row["env"], row["model"]]
+        errors = [
+            f"{fmt(source[key + 'mae'])} ± {fmt(source[key + 'ci95'], 2)}"
+            for key in ("one_step_", "")
+            for source in (replayed, row)
+        ]
+        cells.append([row["env"], row["model"], row["decoding"], *errors])
+    columns = ["env", "model", "decoding"]
+    columns += [f"{steps} MAE, {data}" for steps in ("1-step", "32-step") for data in ("replay test", "whole range")]
+    table = markdown_table(pd.DataFrame(cells, columns=columns), align=("left",) * 3 + ("right",) * 4)
+    energies = [
+        f"- {env}: training states' energies {found['train_energy_min']:.2f} to {found['train_energy_max']:.2f} "
+        f"(the system's own units); {found['above']:.0%} of the whole-range starts lie above them."
+        for env, found in coverage.items()
+    ]
+    head = (
+        f"### Beyond the replay data\n\nThe same models, each with the decoding it was trained with, on {n} "
+        f"trajectories of {TEST_STEPS} steps per system from states drawn over its whole range (uniform random "
+        "actions), beside their errors on the replay test episodes:"
+    )
+    return "\n".join([head, "", table, CI95, "", *energies]) + "\n"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.benchmarks.replay", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -297,6 +352,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--window-steps", type=int, default=16, help="steps of the training windows")
     parser.add_argument("--window-stride", type=int, default=1, help="steps between training window starts")
     parser.add_argument("--test-fraction", type=float, default=0.3, help="fraction of episodes held out for testing")
+    parser.add_argument(
+        "--whole-range-test",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also test on N whole-range trajectories of 32 steps per system (the seven systems; 0: off)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seeds SAC, the split, model initialisation and batches")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (default: on a terminal)")
@@ -309,6 +371,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if (args.env is None) == (args.dataset is None):
         parser.error("give either --env (SAC runs) or --dataset (saved datasets)")
+    if args.whole_range_test < 0:
+        parser.error(f"--whole-range-test must be 0 (off) or a number of trajectories, got {args.whole_range_test}")
     try:
         models = parse_models(args.models)
         envs = [name.strip() for name in args.env.split(",") if name.strip()] if args.env else []
@@ -330,8 +394,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     per_step: dict[tuple[str, str, str], np.ndarray] = {}
     datasets: dict[str, dict[str, Any]] = {}
+    beyond: list[dict[str, Any]] = []
+    beyond_per_step: dict[tuple[str, str, str], np.ndarray] = {}
+    coverage: dict[str, dict[str, float]] = {}
     for env, (dataset, info) in data.items():
         train, test = dataset.split(args.test_fraction, args.seed)
+        spec = find_system(env)
+        whole_range = None
+        if args.whole_range_test and spec is not None:
+            whole_range = whole_range_test(spec.name, args.whole_range_test, args.seed)
+            coverage[env] = energy_coverage(spec.name, train, whole_range)
+        elif args.whole_range_test:
+            tqdm.write(f"{env} is not one of the seven systems: no whole-range test for it")
         # Copies: overlapping windows are read-only views of the episodes, which torch warns about
         train_windows = train.windows(args.window_steps, args.window_stride).copy()
         test_windows = test.test_windows(steps=TEST_STEPS)
@@ -347,6 +421,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 per_step[env, name, row["decoding"]] = errors[row["decoding"]]
                 if progress:
                     tqdm.write(f"{env}/{name}/{row['decoding']}: 32-step MAE {fmt(row['mae'])}")
+            if whole_range is not None:
+                windows = whole_range.windows(TEST_STEPS)
+                found, beyond_per_step[env, name, "whole range"] = prediction_row(model, windows)
+                beyond.append({"env": env, "model": name, "decoding": model.decoding, **found, **run})
+                beyond_per_step[env, name, "replay test"] = per_step[env, name, model.decoding]
             metadata = {"benchmark": "replay", "dataset": info["path"], "seed": args.seed}
             save_world_model(model, output / "models" / f"{env.replace('/', '_')}_{name}.pt", metadata=metadata)
 
@@ -365,6 +444,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "decodings; the MLP's decoder is exact up to rounding)."
     )
     markdown = markdown_report(head, datasets, rows)
+    if beyond:
+        markdown += "\n" + beyond_report(rows, beyond, coverage, args.whole_range_test)
+        write_csv(output / "whole_range.csv", beyond)
+        error_plot(
+            beyond_per_step, output / "whole_range_error_per_step.png", {"whole range": "-", "replay test": "--"}
+        )
     write_csv(output / "results.csv", rows)
     steps_csv = [
         {"env": env, "model": model, "decoding": decoding, "step": step, "mae": float(mae)}
@@ -376,6 +461,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     settings = {key: str(value) if isinstance(value, Path) else value for key, value in vars(args).items()}
     settings["dataset"] = [str(path) for path in args.dataset] if args.dataset else None
     report = dict(command=command, machine=machine, settings=settings, datasets=datasets, rows=rows)
+    report |= dict(whole_range_rows=beyond, energy_coverage=coverage)
     report["per_step"] = {"/".join(key): errors.tolist() for key, errors in per_step.items()}
     publish(output, "table", report, markdown)
     return report
