@@ -400,10 +400,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for env, (dataset, info) in data.items():
         train, test = dataset.split(args.test_fraction, args.seed)
         spec = find_system(env)
-        whole_range = None
+        whole_range_windows = None
         if args.whole_range_test and spec is not None:
             whole_range = whole_range_test(spec.name, args.whole_range_test, args.seed)
             coverage[env] = energy_coverage(spec.name, train, whole_range)
+            whole_range_windows = whole_range.windows(TEST_STEPS)
         elif args.whole_range_test:
             tqdm.write(f"{env} is not one of the seven systems: no whole-range test for it")
         # Copies: overlapping windows are read-only views of the episodes, which torch warns about
@@ -421,9 +422,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 per_step[env, name, row["decoding"]] = errors[row["decoding"]]
                 if progress:
                     tqdm.write(f"{env}/{name}/{row['decoding']}: 32-step MAE {fmt(row['mae'])}")
-            if whole_range is not None:
-                windows = whole_range.windows(TEST_STEPS)
-                found, beyond_per_step[env, name, "whole range"] = prediction_row(model, windows)
+            if whole_range_windows is not None:
+                found, beyond_per_step[env, name, "whole range"] = prediction_row(model, whole_range_windows)
                 beyond.append({"env": env, "model": name, "decoding": model.decoding, **found, **run})
                 beyond_per_step[env, name, "replay test"] = per_step[env, name, model.decoding]
             metadata = {"benchmark": "replay", "dataset": info["path"], "seed": args.seed}
