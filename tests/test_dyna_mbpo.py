@@ -261,9 +261,23 @@ def test_a_branch_starts_function_gets_the_model_generator_and_its_states_are_us
     np.testing.assert_array_equal(observations[5:], np.tile([1.0, 0.0, 0.5], (5, 1)))
 
 
+def test_pendulum_v1_whole_range_branches_start_at_speeds_its_resets_never_give():
+    model = agent("Pendulum-v1", world_model="dnn_residual", ensemble_size=2, n_elites=2, rollout_horizon=1,
+                  branch_starts="whole_range", branch_starts_fraction=0.5, clip_sigma=1e9)  # fmt: skip
+    model.learn(250)
+    starts = model.imagine(64).observations.numpy()
+    replay = model.replay_buffer.observations[: model.replay_buffer.size(), 0]
+    distance = np.abs(starts[:, None] - replay[None]).max(-1).min(-1)
+    assert (distance[:32] < 1e-6).all() and (distance[32:] > 1e-3).all()  # 32 rows of the buffer, then 32 drawn
+    drawn = starts[32:]
+    np.testing.assert_allclose(drawn[:, 0] ** 2 + drawn[:, 1] ** 2, 1.0, atol=1e-5)
+    assert np.abs(drawn[:, 2]).max() > np.abs(replay[:, 2]).max() and np.abs(drawn[:, 2]).max() <= 8.0
+
+
 def test_branch_starts_that_cannot_work_are_refused_with_the_fix():
-    with pytest.raises(ValueError, match="Pendulum-v1, not one of the seven systems: pass a function"):
-        agent("Pendulum-v1", world_model="dnn_residual", ensemble_size=1, n_elites=1, branch_starts="whole_range")
+    with pytest.raises(ValueError, match="InvertedPendulum-v5, which has no whole-range draw: pass a function"):
+        agent("InvertedPendulum-v5", world_model="dnn_residual", ensemble_size=1, n_elites=1,
+              branch_starts="whole_range")  # fmt: skip
     model = agent("pendulum", world_model="dnn_residual", ensemble_size=1, n_elites=1,
                   branch_starts=lambda n, rng: np.zeros((n, 2)))  # fmt: skip
     wrong_shape = r"must return 25 finite raw observations of shape \(25, 3\); it returned shape \(25, 2\)"

@@ -178,3 +178,23 @@ def test_wrong_observation_size_raises() -> None:
     obs = th.zeros(4, 12)
     with pytest.raises(ValueError, match="11 entries"):
         task("Hopper-v5").termination(obs, th.zeros(4, 3), obs)
+
+
+def test_pendulum_whole_range_draws_are_the_env_observations_of_every_reachable_state() -> None:
+    draws = task("Pendulum-v1").whole_range(2000, np.random.default_rng(3))
+    again = task("Pendulum-v1").whole_range(2000, np.random.default_rng(3))
+    np.testing.assert_array_equal(draws, again)
+    env = gym.make("Pendulum-v1")
+    env.reset(seed=0)
+    assert draws.dtype == np.float32 and draws.shape == (2000, 3)
+    assert all(env.observation_space.contains(row) for row in draws)
+    for row in draws[:20]:  # each is the observation of the state (theta, theta_dot) it was drawn from
+        env.unwrapped.state = np.array([np.arctan2(row[1], row[0]), row[2]], dtype=np.float64)
+        np.testing.assert_allclose(env.unwrapped._get_obs(), row, atol=1e-6)
+    # falling from upright at rest reaches sqrt(3 g / l * 2) = 7.7 rad/s at the bottom (g = 10, l = 1); resets stay
+    # within 1 rad/s; the draws cover the circle and speeds beyond the fall's
+    env.unwrapped.state = np.array([1e-3, 0.0])
+    fastest = max(abs(env.step(np.zeros(1))[0][2]) for _ in range(100))
+    assert 7.0 < fastest < 8.0
+    assert np.abs(draws[:, 2]).max() > fastest and np.histogram(np.arctan2(draws[:, 1], draws[:, 0]), 8)[0].min() > 180
+    assert all(functions.whole_range is None for env_id, functions in TASK_FUNCTIONS.items() if env_id != "Pendulum-v1")

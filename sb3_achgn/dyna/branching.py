@@ -53,10 +53,12 @@ class BranchingMixin:
 
     def _drawn_starts(self, n: int) -> np.ndarray:
         """``n`` raw observations from ``branch_starts`` (not ``"replay"``), drawn with the agent's model generator."""
-        if self.branch_starts == "whole_range":
+        if self.branch_starts == "whole_range" and self._physics_spec is not None:
             spec = self._physics_spec
             qpos, qvel = sample_initial_states(spec.name, n, seed=int(self._model_rng.integers(2**31)))
             return np.asarray(spec.generalized_to_obs(qpos, qvel))
+        if self.branch_starts == "whole_range":  # a Gymnasium task with a closed-form range (_check_branch_starts)
+            return self._task.whole_range(n, self._model_rng)
         drawn = np.asarray(self.branch_starts(n, self._model_rng))
         expected = (n, *self.observation_space.shape)
         finite = bool(np.all(np.isfinite(drawn)))
@@ -68,15 +70,19 @@ class BranchingMixin:
         return drawn
 
     def _check_branch_starts(self) -> None:
-        """Refuse ``branch_starts="whole_range"`` where it has no meaning: not one of the seven systems, or frames."""
-        if self.branch_starts != "whole_range" or (self._physics_spec is not None and not self.pixel_model):
+        """Refuse ``branch_starts="whole_range"`` where it has no meaning: frames, or an env that is neither one of
+        the seven systems nor a Gymnasium task with a closed-form range (``TaskFunctions.whole_range``)."""
+        if self.branch_starts != "whole_range":
+            return
+        has_range = self._physics_spec is not None or (self._task is not None and self._task.whole_range is not None)
+        if has_range and not self.pixel_model:
             return
         env_id = self._model_setting["env_id"] or "this env"
-        where = "frame stacks" if self.pixel_model else f"{env_id}, not one of the seven systems"
+        where = "frame stacks" if self.pixel_model else f"{env_id}, which has no whole-range draw"
         raise ValueError(
             f"branch_starts='whole_range' draws state vectors of the seven systems (sb3_achgn.data."
-            f"sample_initial_states); this agent sees {where}: pass a function (n, rng) -> (n, *obs_shape) raw "
-            "observations, or branch_starts='replay'"
+            f"sample_initial_states) or of Pendulum-v1 (sb3_achgn.envs.task_functions); this agent sees {where}: "
+            "pass a function (n, rng) -> (n, *obs_shape) raw observations, or branch_starts='replay'"
         )
 
     def _rollout(self, n_branches: int) -> None:

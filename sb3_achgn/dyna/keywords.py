@@ -121,8 +121,8 @@ def check_dyna_keywords(agent: Any) -> None:
     starts = agent.branch_starts
     if not (callable(starts) or (isinstance(starts, str) and starts in BRANCH_STARTS)):
         raise ValueError(
-            f"branch_starts must be 'replay', 'whole_range' (the seven systems) or a function (n, rng) -> (n, "
-            f"*obs_shape) raw observations, got {starts!r}"
+            "branch_starts must be 'replay', 'whole_range' (the seven systems, Pendulum-v1) or a function (n, rng) -> "
+            f"(n, *obs_shape) raw observations, got {starts!r}"
         )
     fraction = agent.branch_starts_fraction
     if isinstance(fraction, bool) or not isinstance(fraction, int | float) or not 0.0 < fraction <= 1.0:

@@ -68,10 +68,11 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
     :param branch_starts: where branches start: ``"replay"``, real states of the replay buffer (MBPO);
         ``"whole_range"``, a ``branch_starts_fraction`` of them at states drawn over the whole reachable range of
         one of the seven systems (every angle on the circle, velocities over the system's typical range:
-        :func:`sb3_achgn.data.sample_initial_states`), the rest at replay states; or a function ``(n, rng) ->
-        (n, *obs_shape)`` of raw observations (``rng`` a numpy Generator), used the same way. States the agent has
-        not visited yet then get imagined transitions and rewards (docs/dyna.md, "Branches from states not
-        visited"); raise ``clip_sigma`` with them, since it drops predictions far from the real data.
+        :func:`sb3_achgn.data.sample_initial_states`) or of Pendulum-v1 (speeds up to its clip:
+        :func:`sb3_achgn.envs.task_functions.pendulum_whole_range`), the rest at replay states; or a function
+        ``(n, rng) -> (n, *obs_shape)`` of raw observations (``rng`` a numpy Generator), used the same way. States
+        the agent has not visited yet then get imagined transitions and rewards (docs/dyna.md, "Branches from
+        states not visited"); raise ``clip_sigma`` with them, since it drops predictions far from the real data.
     :param branch_starts_fraction: the share of branches that start at ``branch_starts``' states (not ``"replay"``).
     :param kwargs: the world-model keywords, then the base agent's (SAC's, CrossQ's, TQC's), unchanged.
     """

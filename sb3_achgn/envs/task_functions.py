@@ -21,12 +21,15 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch as th
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 """``(obs (B, o), action (B, a) in the env's units, next_obs (B, o)) -> reward (B,)``."""
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 """``(obs (B, o), action (B, a) in the env's units, next_obs (B, o)) -> terminated (B,)``, bool."""
+StateDraw = Callable[[int, np.random.Generator], np.ndarray]
+"""``(n, rng) -> (n, obs_dim)`` raw observations drawn over the task's whole reachable state range, float32."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,9 @@ class TaskFunctions:
     """Exact reward of a transition; None where the observations do not determine it (the task says why)."""
     termination: TerminationFn
     """Gymnasium's ``terminated`` flag of a transition; all False for tasks that never terminate."""
+    whole_range: StateDraw | None = None
+    """Observations over every state the task can reach (a Dyna's ``branch_starts="whole_range"``); None where the
+    task has no such closed-form range."""
 
 
 def _check_obs_dim(next_obs: th.Tensor, obs_dim: int, env_id: str) -> None:
@@ -68,6 +74,21 @@ def pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> t
     theta = th.atan2(obs[..., 1], obs[..., 0])  # (B,)
     u = action[..., 0].clamp(-PENDULUM_MAX_TORQUE, PENDULUM_MAX_TORQUE)  # (B,)
     return -(theta**2 + 0.1 * obs[..., 2] ** 2 + 0.001 * u**2)  # PendulumEnv.step's cost weights
+
+
+PENDULUM_MAX_SPEED = 8.0  # PendulumEnv.max_speed; step clips theta_dot to [-max_speed, max_speed]
+
+
+def pendulum_whole_range(n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` observations ``(cos theta, sin theta, theta_dot)`` with theta uniform on the circle and theta_dot uniform
+    on ``[-max_speed, max_speed]``, float32 ``(n, 3)``.
+
+    The env's resets draw theta over the whole circle too, but theta_dot only within [-1, 1]; falling from upright
+    at rest reaches sqrt(60) = 7.7 rad/s at the bottom, so the speed clip bounds what a swing can reach.
+    """
+    theta = rng.uniform(-math.pi, math.pi, size=n)
+    theta_dot = rng.uniform(-PENDULUM_MAX_SPEED, PENDULUM_MAX_SPEED, size=n)
+    return np.stack([np.cos(theta), np.sin(theta), theta_dot], axis=-1).astype(np.float32)
 
 
 # -- InvertedPendulum-v5 (mujoco/inverted_pendulum_v5.py) ------------------------------------------------------------
@@ -205,7 +226,7 @@ def walker_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -
 TASK_FUNCTIONS: dict[str, TaskFunctions] = {
     task.env_id: task
     for task in (
-        TaskFunctions("Pendulum-v1", pendulum_reward, never_terminates),
+        TaskFunctions("Pendulum-v1", pendulum_reward, never_terminates, pendulum_whole_range),
         TaskFunctions("InvertedPendulum-v5", inverted_pendulum_reward, inverted_pendulum_termination),
         TaskFunctions("InvertedDoublePendulum-v5", double_pendulum_reward, double_pendulum_termination),
         TaskFunctions("Reacher-v5", reacher_reward, never_terminates),
