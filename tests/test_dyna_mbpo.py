@@ -230,17 +230,25 @@ def test_disagreement_stops_branches():
 
 
 # -- where branches start --------------------------------------------------------------------------------------
-def test_whole_range_branches_start_at_drawn_states_of_the_system_and_at_replay_states():
-    model = agent("pendulum", world_model="dnn_residual", ensemble_size=2, n_elites=2, rollout_horizon=1,
-                  branch_starts="whole_range", branch_starts_fraction=0.25, clip_sigma=1e9)  # fmt: skip
+def drawn_branch_starts(env: str, fraction: float) -> tuple[np.ndarray, np.ndarray, ACHGNDyna]:
+    """The drawn starts of 64 branches after 250 steps, checked to come after the replay ones, with the replay
+    observations and the agent."""
+    model = agent(env, world_model="dnn_residual", ensemble_size=2, n_elites=2, rollout_horizon=1,
+                  branch_starts="whole_range", branch_starts_fraction=fraction, clip_sigma=1e9)  # fmt: skip
     model.learn(250)
     starts = model.imagine(64).observations.numpy()
     replay = model.replay_buffer.observations[: model.replay_buffer.size(), 0]
     distance = np.abs(starts[:, None] - replay[None]).max(-1).min(-1)  # to the nearest row of the (float64) buffer
-    assert (distance[:48] < 1e-6).all() and (distance[48:] > 1e-3).all()  # 48 rows of the buffer, then 16 drawn
-    drawn = starts[48:]
-    # states of the pendulum (cos, sin, angular velocity) over the whole circle, not the buffer's near-rest ones
+    n_replay = 64 - round(fraction * 64)
+    assert (distance[:n_replay] < 1e-6).all() and (distance[n_replay:] > 1e-3).all()  # rows of the buffer, then drawn
+    drawn = starts[n_replay:]
+    # states of a pendulum (cos, sin, angular velocity) over the whole circle
     np.testing.assert_allclose(drawn[:, 0] ** 2 + drawn[:, 1] ** 2, 1.0, atol=1e-5)
+    return drawn, replay, model
+
+
+def test_whole_range_branches_start_at_drawn_states_of_the_system_and_at_replay_states():
+    drawn, replay, model = drawn_branch_starts("pendulum", 0.25)  # 48 rows of the buffer, then 16 drawn
     assert drawn[:, 0].max() > 0.5 > replay[:, 0].max()  # some within 60 degrees of upright; the buffer has none
     assert np.abs(drawn[:, 2]).max() <= model._physics_spec.typical_velocity[0]
 
@@ -262,15 +270,7 @@ def test_a_branch_starts_function_gets_the_model_generator_and_its_states_are_us
 
 
 def test_pendulum_v1_whole_range_branches_start_at_speeds_its_resets_never_give():
-    model = agent("Pendulum-v1", world_model="dnn_residual", ensemble_size=2, n_elites=2, rollout_horizon=1,
-                  branch_starts="whole_range", branch_starts_fraction=0.5, clip_sigma=1e9)  # fmt: skip
-    model.learn(250)
-    starts = model.imagine(64).observations.numpy()
-    replay = model.replay_buffer.observations[: model.replay_buffer.size(), 0]
-    distance = np.abs(starts[:, None] - replay[None]).max(-1).min(-1)
-    assert (distance[:32] < 1e-6).all() and (distance[32:] > 1e-3).all()  # 32 rows of the buffer, then 32 drawn
-    drawn = starts[32:]
-    np.testing.assert_allclose(drawn[:, 0] ** 2 + drawn[:, 1] ** 2, 1.0, atol=1e-5)
+    drawn, replay, _ = drawn_branch_starts("Pendulum-v1", 0.5)
     assert np.abs(drawn[:, 2]).max() > np.abs(replay[:, 2]).max() and np.abs(drawn[:, 2]).max() <= 8.0
 
 
