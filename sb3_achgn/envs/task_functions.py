@@ -12,7 +12,8 @@ Every function takes ``obs (B, obs_dim)``, ``action (B, act_dim)`` in the env's 
 ``next_obs (B, obs_dim)``, in any float dtype on any device, and returns ``(B,)``: the reward in the input's dtype,
 or ``terminated`` as bool. A reward is given where those three tensors determine it: exactly, except for
 InvertedDoublePendulum's, which is off by MuJoCo's integrator lag (see ``double_pendulum_reward``); where they do
-not, ``reward=None``, and the comment above ``TASK_FUNCTIONS`` says why.
+not, ``reward=None``, and the comment above ``TASK_FUNCTIONS`` says why. Where the task's reachable states have a
+closed form, ``whole_range`` draws observations over them (numpy, for a Dyna's ``branch_starts="whole_range"``).
 """
 
 from __future__ import annotations
