@@ -15,6 +15,7 @@ import torch as th
 from sb3_achgn.data import sample_initial_states
 from sb3_achgn.dyna.imagination import ImaginedRollout, extend_buffer
 from sb3_achgn.dyna.keywords import horizon_at
+from sb3_achgn.envs.task_functions import WHOLE_RANGE_TASKS
 from sb3_achgn.world_models import WorldModelEnsemble
 
 
@@ -81,8 +82,9 @@ class BranchingMixin:
         where = "frame stacks" if self.pixel_model else f"{env_id}, which has no whole-range draw"
         raise ValueError(
             f"branch_starts='whole_range' draws state vectors of the seven systems (sb3_achgn.data."
-            f"sample_initial_states) or of Pendulum-v1 (sb3_achgn.envs.task_functions); this agent sees {where}: "
-            "pass a function (n, rng) -> (n, *obs_shape) raw observations, or branch_starts='replay'"
+            f"sample_initial_states) or of {', '.join(WHOLE_RANGE_TASKS)} (sb3_achgn.envs.task_functions); this "
+            f"agent sees {where}: pass a function (n, rng) -> (n, *obs_shape) raw observations, or "
+            "branch_starts='replay'"
         )
 
     def _rollout(self, n_branches: int) -> None:

@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_achgn.envs.task_functions import WHOLE_RANGE_TASKS
+
 BRANCH_STARTS = ("replay", "whole_range")
 """Where imagined branches may start (``branch_starts``): the replay buffer's real states only (MBPO), or also
 states drawn over the whole reachable range of one of the seven systems (:func:`sb3_achgn.data.sample_initial_states`).
@@ -121,8 +123,8 @@ def check_dyna_keywords(agent: Any) -> None:
     starts = agent.branch_starts
     if not (callable(starts) or (isinstance(starts, str) and starts in BRANCH_STARTS)):
         raise ValueError(
-            "branch_starts must be 'replay', 'whole_range' (the seven systems, Pendulum-v1) or a function (n, rng) -> "
-            f"(n, *obs_shape) raw observations, got {starts!r}"
+            f"branch_starts must be 'replay', 'whole_range' (the seven systems, {', '.join(WHOLE_RANGE_TASKS)}) or a "
+            f"function (n, rng) -> (n, *obs_shape) raw observations, got {starts!r}"
         )
     fraction = agent.branch_starts_fraction
     if isinstance(fraction, bool) or not isinstance(fraction, int | float) or not 0.0 < fraction <= 1.0:

@@ -237,6 +237,10 @@ TASK_FUNCTIONS: dict[str, TaskFunctions] = {
 }
 
 
+WHOLE_RANGE_TASKS = tuple(env_id for env_id, task in TASK_FUNCTIONS.items() if task.whole_range is not None)
+"""The Gymnasium tasks with a closed-form whole-range draw (``TaskFunctions.whole_range``)."""
+
+
 def task_functions(env_id: str | None) -> TaskFunctions | None:
     """The closed forms of a Gymnasium task by its exact id, or None for any other id or None.
 
