@@ -61,7 +61,7 @@ def test_hamiltonian_step_is_euler_on_the_learned_h_with_a_force_that_vanishes_a
     q, p = latent[:, :n], latent[:, n:]
     expected = th.cat([q + model.dt * grad[:, n:], p - model.dt * grad[:, :n]], -1)
     zero = th.zeros(4, 1, dtype=th.float64)
-    assert th.allclose(model.force(latent, zero), th.zeros(4, n, dtype=th.float64), atol=1e-12)
+    assert th.equal(model.force(latent, zero), th.zeros(4, n, dtype=th.float64))  # exactly: zero_force
     assert th.allclose(model.step(latent, zero), expected, atol=1e-10)
     pushed = model.step(latent, th.ones(4, 1, dtype=th.float64))
     # A push moves only the momenta, and by the force

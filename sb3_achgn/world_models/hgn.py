@@ -27,7 +27,7 @@ from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.geco import GECO
 from sb3_achgn.world_models.hamiltonian import HamiltonianMLP, autograd_input_gradient
 from sb3_achgn.world_models.integrators import INTEGRATORS
-from sb3_achgn.world_models.networks import mlp
+from sb3_achgn.world_models.networks import mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
 
 ACTION_EMBEDDINGS = ("zero_force", "paper", "affine")
@@ -217,11 +217,8 @@ class HamiltonianGenerativeNetwork(WorldModel):
         inputs = th.cat([x_normalized, self.normalize_act(action)], -1)
         if self.action_embedding_form == "paper":
             return self.action_net(inputs)
-        # A(x, a) - A(x, 0) as two passes of the same shape, so that at a = 0 both are the same computation and the
-        # difference is exactly zero. One stacked pass (2, B, ...) is not: a CPU's matrix kernels may sum a row
-        # differently by its position in the batch (measured on an AMD EPYC: differences of 1e-17).
         at_zero = th.cat([x_normalized, self.normalize_act(th.zeros_like(action))], -1)
-        return self.action_net(inputs) - self.action_net(at_zero)
+        return zero_force(self.action_net, inputs, at_zero)
 
     def hamiltonian(self, latent: th.Tensor) -> th.Tensor:
         """The learned H ``(B,)`` at the latent states ``(B, 2n)``; INP-HGN's H(q, p, a) at zero action."""

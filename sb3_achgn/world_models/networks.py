@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch as th
 from torch import nn
 
 ACTIVATION_MODULES: dict[str, type[nn.Module]] = {
@@ -24,3 +25,14 @@ def mlp(in_dim: int, out_dim: int, hidden_sizes: tuple[int, ...], activation: st
         size = width
     layers.append(nn.Linear(size, out_dim))
     return nn.Sequential(*layers)
+
+
+def zero_force(action_net: nn.Module, pushed: th.Tensor, at_zero: th.Tensor) -> th.Tensor:
+    """A(., a) - A(., 0): the action network at the inputs with the action (``pushed``) minus at the same inputs with
+    the zero action (``at_zero``), both ``(B, in_dim)`` -> ``(B, n)``.
+
+    Two passes of one shape, so that at a = 0 they are the same computation and the difference is exactly zero. One
+    stacked pass (2, B, ...) is not: a CPU's matrix kernels may sum a row differently by its position in the batch
+    (measured on an AMD EPYC: differences of 1e-17).
+    """
+    return action_net(pushed) - action_net(at_zero)

@@ -43,7 +43,7 @@ from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.geco import GECO
 from sb3_achgn.world_models.hamiltonian import HamiltonianMLP
 from sb3_achgn.world_models.integrators import INTEGRATORS
-from sb3_achgn.world_models.networks import mlp
+from sb3_achgn.world_models.networks import mlp, zero_force
 from sb3_achgn.world_models.registry import UnknownWorldModelError
 
 CHANNELS = 3
@@ -277,11 +277,9 @@ class PixelWorldModel(WorldModel):
         """AC-HGN's push on the momenta, A(s, a) - A(s, 0) ``(B, n)``, zero at zero action; None without one."""
         if self.action_net is None:
             return None
-        at_zero = self.normalize_act(th.zeros_like(action))
-        # (2, B, 2n + act_dim) -> (2, B, n) in one pass
         pushed = th.cat([latent, self.normalize_act(action)], -1)
-        forces = self.action_net(th.stack([pushed, th.cat([latent, at_zero], -1)]))
-        return forces[0] - forces[1]
+        at_zero = th.cat([latent, self.normalize_act(th.zeros_like(action))], -1)
+        return zero_force(self.action_net, pushed, at_zero)
 
     # -- the contract --------------------------------------------------------------------------------------------
     def encode(self, observations: th.Tensor) -> th.Tensor:
