@@ -9,7 +9,8 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_achgn.dyna import ACHGNDyna, MixedSampler, WorldModelMismatchError
 from sb3_achgn.envs import get_physics_spec
-from sb3_achgn.world_models import UnsupportedSpaceError
+from sb3_achgn.envs.task_functions import task_functions
+from sb3_achgn.world_models import UnsupportedSpaceError, WorldModelUnavailableError
 
 TINY_NETS = {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 4}
 FAST = dict(
@@ -140,6 +141,25 @@ def test_save_load_predicts_the_same_and_keeps_learning(tmp_path):
         ACHGNDyna.load(tmp_path / "agent", world_model="dnn")
 
 
+def test_lnn_on_pendulum_v1_reads_the_task_coordinates_and_loads_without_env(tmp_path):
+    """Pendulum-v1 is no sb3_achgn system, but its observation is (cos, sin, speed): the LNN gets the task's
+    coordinates (dt 0.05) while imagined rewards stay Pendulum-v1's closed form, and the archive alone rebuilds it."""
+    model = agent("Pendulum-v1", world_model="lnn")
+    assert model.world_model.physics_spec is task_functions("Pendulum-v1").coordinates
+    assert model.world_model.dt == 0.05 and model.reward_source == "closed_form" and model._physics_spec is None
+    model.learn(250)
+    assert model.last_refit is not None
+    model.save(tmp_path / "agent")
+    loaded = ACHGNDyna.load(tmp_path / "agent")  # no env
+    obs = th.as_tensor(task_functions("Pendulum-v1").whole_range(16, np.random.default_rng(0)))
+    actions = th.rand(16, 3, 1, generator=th.Generator().manual_seed(0)) * 2 - 1
+    assert loaded.world_model.physics_spec.name == "Pendulum-v1"
+    predicted = loaded.world_model.rollout(obs, actions)
+    th.testing.assert_close(predicted, model.world_model.rollout(obs, actions), rtol=0, atol=0)
+    with pytest.raises(WorldModelUnavailableError, match="Pendulum-v1"):
+        agent("InvertedPendulum-v5", world_model="lnn")  # no coordinates for this task
+
+
 def test_same_seed_same_actions():
     actions = []
     for _ in range(2):
@@ -220,10 +240,14 @@ def test_quickstart_stops_at_the_threshold_and_cites_sac(tmp_path, capsys):
     from sb3_achgn.dyna.quickstart import main, reference_sac_steps
 
     argv = ["--timesteps", "600", "--eval-freq", "150", "--learning-starts", "100", "--eval-episodes", "1"]
+    argv += ["--world-model", "lnn", "--branch-starts", "whole_range", "--clip-sigma", "1e6"]  # make run's
     result = main([*argv, "--threshold=-1e9", "--output", str(tmp_path), "--no-progress"])  # Pendulum-v1
     assert result["timesteps"] == 150 and result["steps_to_threshold"] == 150  # stopped at the first evaluation
+    loaded = ACHGNDyna.load(tmp_path / "model.zip")
+    assert (loaded.world_model_name, loaded.branch_starts, loaded.clip_sigma) == ("lnn", "whole_range", 1e6)
     out = capsys.readouterr().out
-    assert reference_sac_steps("Pendulum-v1")  # the committed benchmark is there to cite
+    assert "ACHGNDyna (lnn, whole_range branches) on Pendulum-v1" in out
+    assert any(where.startswith("rl-pendulum-v1-lnn: sac") for where in reference_sac_steps("Pendulum-v1"))
     for algo, steps in reference_sac_steps("Pendulum-v1").items():
         assert f"docs/results/{algo}" in out and len(steps) >= 3
 

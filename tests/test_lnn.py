@@ -229,8 +229,8 @@ def test_fits_a_tiny_dataset() -> None:
 
 def test_registry_and_config_round_trip() -> None:
     with pytest.raises(WorldModelUnavailableError, match="PhysicsSpec") as error:
-        make_world_model("lnn", env=gymnasium.make("Pendulum-v1"))
-    assert "generalized coordinates" in str(error.value)
+        make_world_model("lnn", obs_dim=3, act_dim=1, dt=0.05)
+    assert "generalized coordinates" in str(error.value) and "Pendulum-v1" in str(error.value)
 
     th.manual_seed(0)
     model = make_world_model("lnn", system="pendulum", hidden_sizes=(32, 16), substeps=2)
@@ -254,3 +254,33 @@ def test_reacher_has_no_potential() -> None:
     assert th.equal(model.acceleration(q, zeros, zeros), zeros)
     # The pendulum at rest, off the vertical, does accelerate: its potential network acts.
     assert not th.equal(pendulum.acceleration(q[:, :1], zeros[:, :1], zeros[:, :1]), zeros[:, :1])
+
+
+def test_pendulum_v1_coordinates_with_its_true_lagrangian_step_like_the_env() -> None:
+    """Pendulum-v1 steps theta_ddot = 3 g / (2 l) sin theta + 3 u / (m l^2) with g = 10, m = l = 1, u = 2 a: the
+    Lagrangian with M = 1/3 and V = 5 cos theta. Through the task's coordinates (cos, sin, speed; torque 2 per unit
+    action) the LNN with these predicts the env's next observation up to the integrators' difference (the env's
+    semi-implicit Euler against Ralston's RK2), well below the step's own change; V of the wrong sign does not."""
+    env = gymnasium.make("Pendulum-v1").unwrapped
+    rng = th.Generator().manual_seed(0)
+    theta, speed = (th.rand(64, generator=rng) * 2 - 1) * th.pi, (th.rand(64, generator=rng) * 2 - 1) * 4.0
+    actions = th.rand(64, 1, generator=rng) * 2 - 1  # SAC's [-1, 1]; speeds below the env's clip of 8
+    observations, next_observations = [], []
+    for angle, rate, action in zip(theta.tolist(), speed.tolist(), actions[:, 0].tolist(), strict=True):
+        env.state = th.tensor([angle, rate], dtype=th.float64).numpy()
+        observations.append(th.as_tensor(env._get_obs(), dtype=th.float64))
+        next_observations.append(th.as_tensor(env.step([2.0 * action])[0], dtype=th.float64))
+    obs, next_obs = th.stack(observations), th.stack(next_observations)
+
+    def one_step(potential_sign: float) -> th.Tensor:
+        model = make_world_model(
+            "lnn", env=gymnasium.make("Pendulum-v1"), mass_matrix=lambda q: (q * 0.0 + 1.0 / 3.0)[..., None],
+            potential=lambda q: potential_sign * 5.0 * c(q[..., 0]),
+        ).double()  # fmt: skip
+        assert model.dt == 0.05 and model.physics_spec.name == "Pendulum-v1"
+        return model.rollout(obs, actions.double()[:, None])[:, -1]
+
+    change = (next_obs - obs).abs().max(0).values  # about (0.23, 0.20, 0.99)
+    error = (one_step(1.0) - next_obs).abs().max(0).values
+    assert (error < 0.15 * change).all(), (error, change)
+    assert (one_step(-1.0) - next_obs).abs()[:, 2].max() > 1.0  # gravity the wrong way: the speed is off

@@ -127,6 +127,16 @@ def test_run_folders_of_the_committed_results_are_found_again():
     assert rl.slug("dnn_residual[real_ratio=0.5,rollout_freq=25]") == "dnn_residual-real_ratio=0.5-rollout_freq=25"
 
 
+def test_runs_are_read_in_seed_order_not_file_name_order(tmp_path):
+    committed = RESULTS / "rl-pendulum-v1-lnn" / "runs" / "Pendulum-v1" / "sac"
+    for seed in (10, 2, 1):  # seed10.json sorts before seed2.json as a file name
+        for suffix in (".csv", ".json"):
+            target = tmp_path / "runs" / "Pendulum-v1" / "sac" / f"seed{seed}{suffix}"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(committed / f"seed{seed}{suffix}", target)
+    assert [run.seed for run in rl.read_runs(tmp_path)] == [1, 2, 10]
+
+
 def test_smoke_benchmark_end_to_end_and_resume(tmp_path, capsys):
     argv = ["--preset", "smoke", "--timesteps", "300", "--eval-freq", "150", "--jobs", "2", "--output", str(tmp_path)]
     result = rl.main(argv)

@@ -212,5 +212,8 @@ def read_run(path: Path) -> Run:
 
 
 def read_runs(output: Path) -> list[Run]:
-    """Every finished run (one with its JSON) under ``output/runs``."""
-    return [read_run(path.with_suffix("")) for path in sorted((output / "runs").glob("*/*/seed*.json"))]
+    """Every finished run (one with its JSON) under ``output/runs``, by folder and then by seed as a number
+    (seed 2 before seed 10, so per-seed lists of the report follow the seeds)."""
+    paths = (output / "runs").glob("*/*/seed*.json")
+    ordered = sorted(paths, key=lambda path: (path.parent, int(path.stem.removeprefix("seed"))))
+    return [read_run(path.with_suffix("")) for path in ordered]

@@ -39,6 +39,7 @@ from sb3_achgn.world_models import (
     make_world_model,
 )
 from sb3_achgn.world_models.pixels import CHANNELS, PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
+from sb3_achgn.world_models.registry import world_model_class
 
 SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")
 MODEL_MAX_HOLDOUT = 1000
@@ -202,6 +203,14 @@ class WorldModelMixin(DynaArchiveMixin):
             self.world_model_name, self.ensemble_size, self.n_elites, seed=self.seed, **where, **kwargs
         )
 
+    def _world_model_spec(self, spec: PhysicsSpec | None) -> PhysicsSpec | None:
+        """The spec the world model is built with: the system's; on a Gymnasium task, its coordinates
+        (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a spec (the LNN), else None."""
+        if spec is not None or self._task is None or self._task.coordinates is None:
+            return spec
+        cls = self.world_model_class or world_model_class(self.world_model_name)[0]
+        return self._task.coordinates if cls.needs_physics_spec else None
+
     def _setup_model(self) -> None:
         super()._setup_model()
         obs_dim, act_dim = self._check_agent_spaces(self.observation_space, self.action_space)
@@ -212,7 +221,7 @@ class WorldModelMixin(DynaArchiveMixin):
         self._physics_spec = spec
         # The closed forms read state vectors: an agent on frames learns its rewards and terminations.
         self._task = None if self.pixel_model else task_functions(setting["env_id"])
-        self.world_model = self._build_world_model(setting, spec).to(self.device)
+        self.world_model = self._build_world_model(setting, self._world_model_spec(spec)).to(self.device)
         self.world_model_trainer = WorldModelTrainer(
             self.world_model, gradient_steps=self.model_gradient_steps, batch_size=self.model_batch_size,
             learning_rate=self.model_learning_rate, eval_every=self.model_eval_every, patience=self.model_patience,

@@ -30,9 +30,13 @@ from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
-REFERENCES = (RESULTS / "rl-pendulum-v1-mbpo" / "summary.json", RESULTS / "rl-pendulum-v1-sac" / "summary.json")
+REFERENCES = (
+    RESULTS / "rl-pendulum-v1-lnn" / "summary.json",
+    RESULTS / "rl-pendulum-v1-mbpo" / "summary.json",
+    RESULTS / "rl-pendulum-v1-sac" / "summary.json",
+)
 """The committed RL benchmarks whose SAC rows ``main`` prints beside ACHGNDyna's steps (in a source checkout): SAC
-at 10 and 20 updates per step, and at SB3's 1."""
+at 10 updates per step beside the LNN Dyna, at 10 and 20 beside the other Dynas, and at SB3's 1."""
 SCALES = {"Pendulum-v1": "returns are at most 0; -200 and above counts as solved"}
 """How to read a task's return; the seven systems' lie in [0, 1000]."""
 
@@ -104,6 +108,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--env", default="Pendulum-v1", help="a system's short name or any Gymnasium id")
     parser.add_argument("--timesteps", type=int, default=5000, help="the most environment steps of training")
     parser.add_argument("--world-model", default="achgn", help="a world-model registry name")
+    parser.add_argument(
+        "--branch-starts", choices=("replay", "whole_range"), default="replay",
+        help="where imagined branches start: replay states, or half of them over the task's whole range",
+    )  # fmt: skip
+    parser.add_argument(
+        "--clip-sigma", type=float, default=None,
+        help="drop imagined observations beyond this many standard deviations of the real ones (default: 10)",
+    )  # fmt: skip
     parser.add_argument("--eval-freq", type=int, default=250, help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--learning-starts", type=int, default=250)
@@ -127,9 +139,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         eval_env, n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(output), verbose=0,
         callback_on_new_best=stop,
     )  # fmt: skip
+    clip = {} if args.clip_sigma is None else {"clip_sigma": args.clip_sigma}
     model = ACHGNDyna(
         "MlpPolicy", env, world_model=args.world_model, learning_starts=args.learning_starts,
-        model_learning_starts=args.learning_starts, seed=args.seed, device=args.device,
+        model_learning_starts=args.learning_starts, branch_starts=args.branch_starts, seed=args.seed,
+        device=args.device, **clip,
     )  # fmt: skip
     model.learn(args.timesteps, callback=callback, progress_bar=show_progress() and not args.no_progress)
     model.save(output / "model")
@@ -153,7 +167,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "files": {"model": output / "model.zip", "learning_curve": curve, "evaluations": output / "evaluations.npz"},
     }
     scale = SCALES.get(env_id, "returns in [0, 1000]" if env_id.startswith("sb3_achgn/") else "")
-    print(f"ACHGNDyna ({args.world_model}) on {env_id}, {model.num_timesteps} steps, seed {args.seed} ({scale}):")
+    where = f"{args.world_model}, {args.branch_starts} branches"
+    print(f"ACHGNDyna ({where}) on {env_id}, {model.num_timesteps} steps, seed {args.seed} ({scale}):")
     print(f"  mean evaluation return {result['eval_mean']:.1f} ± {result['eval_std']:.1f} over {args.eval_episodes} "
           f"episodes; random policy {result['random_mean']:.1f}")  # fmt: skip
     if threshold is not None:

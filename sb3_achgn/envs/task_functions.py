@@ -14,6 +14,9 @@ or ``terminated`` as bool. A reward is given where those three tensors determine
 InvertedDoublePendulum's, which is off by MuJoCo's integrator lag (see ``double_pendulum_reward``); where they do
 not, ``reward=None``, and the comment above ``TASK_FUNCTIONS`` says why. Where the task's reachable states have a
 closed form, ``whole_range`` draws observations over them (numpy, for a Dyna's ``branch_starts="whole_range"``).
+Where the observation is the task's generalized coordinates and velocities (cos and sin of an angle, then its
+speed), ``coordinates`` describes them as a :class:`~sb3_achgn.envs.systems.PhysicsSpec`, for the world models that
+need one (the LNN).
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch as th
+
+from sb3_achgn.envs.systems import PhysicsSpec
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 """``(obs (B, o), action (B, a) in the env's units, next_obs (B, o)) -> reward (B,)``."""
@@ -46,6 +51,11 @@ class TaskFunctions:
     whole_range: StateDraw | None = None
     """Observations over every state the task can reach (a Dyna's ``branch_starts="whole_range"``); None where the
     task has no such closed-form range."""
+    coordinates: PhysicsSpec | None = None
+    """The task's generalized coordinates, actuation and time step, for the world models that read (q, q_dot) off
+    an observation (``needs_physics_spec``: the LNN); None where the observation is not ordered as a
+    :class:`PhysicsSpec`'s (positions, then velocities). Only its mechanics are meant: its ``reward`` is the seven
+    systems' swing-up reward, not the task's (``reward`` above is)."""
 
 
 def _check_obs_dim(next_obs: th.Tensor, obs_dim: int, env_id: str) -> None:
@@ -78,6 +88,17 @@ def pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> t
 
 
 PENDULUM_MAX_SPEED = 8.0  # PendulumEnv.max_speed; step clips theta_dot to [-max_speed, max_speed]
+
+
+# Pendulum-v1's mechanics as a PhysicsSpec: one hinge, theta = 0 upright (the spec's convention too), observed as
+# (cos theta, sin theta, theta_dot), the spec's layout; the torque u = 2 a for SAC's a in [-1, 1]; dt = 0.05 s. Its
+# step, theta_dot += (3 g / (2 l) sin theta + 3 u / (m l^2)) dt with g = 10, m = l = 1, is a Lagrangian system with
+# M = m l^2 / 3 and V = (m g l / 2) cos theta; the semi-implicit Euler step and the speed clip are not, and an LNN
+# learns them only approximately. The spec's reset fields (init_qpos hanging, episode_steps) mirror the env's.
+PENDULUM_COORDINATES = PhysicsSpec(
+    "Pendulum-v1", "Pendulum-v1", "", 0.05, ("hinge",), (0,), (PENDULUM_MAX_TORQUE,), gravity=10.0,
+    init_qpos=(math.pi,), episode_steps=200,
+)  # fmt: skip
 
 
 def pendulum_whole_range(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -227,7 +248,7 @@ def walker_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -
 TASK_FUNCTIONS: dict[str, TaskFunctions] = {
     task.env_id: task
     for task in (
-        TaskFunctions("Pendulum-v1", pendulum_reward, never_terminates, pendulum_whole_range),
+        TaskFunctions("Pendulum-v1", pendulum_reward, never_terminates, pendulum_whole_range, PENDULUM_COORDINATES),
         TaskFunctions("InvertedPendulum-v5", inverted_pendulum_reward, inverted_pendulum_termination),
         TaskFunctions("InvertedDoublePendulum-v5", double_pendulum_reward, double_pendulum_termination),
         TaskFunctions("Reacher-v5", reacher_reward, never_terminates),

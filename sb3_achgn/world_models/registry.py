@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
+from sb3_achgn.envs.task_functions import TASK_FUNCTIONS, task_functions
 from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.spaces import check_spaces
 
@@ -47,6 +48,22 @@ def _from_env(env: gym.Env) -> tuple[int, int, float, PhysicsSpec | None]:
     return obs_dim, act_dim, dt, getattr(unwrapped, "physics_spec", None)
 
 
+def _task_coordinates(env: gym.Env) -> PhysicsSpec | None:
+    """A Gymnasium task's coordinates (``TaskFunctions.coordinates``, e.g. Pendulum-v1's), by its id, else None."""
+    task = task_functions(env.spec.id if env.spec is not None else None)
+    return task.coordinates if task is not None else None
+
+
+def _spec_of(system: str | PhysicsSpec) -> PhysicsSpec:
+    """One of the seven systems by short name or id, or a Gymnasium task with coordinates (``"Pendulum-v1"``)."""
+    if isinstance(system, PhysicsSpec):
+        return system
+    task = task_functions(system.strip())
+    if task is not None and task.coordinates is not None:
+        return task.coordinates
+    return get_physics_spec(system)  # its error lists the valid names
+
+
 def make_world_model(
     name: str,
     *,
@@ -60,24 +77,29 @@ def make_world_model(
     """Build the model ``name`` for one of the seven systems (``system=``), a Gymnasium env (``env=``), or given sizes.
 
     :param name: a registry name (see :data:`WORLD_MODELS`).
-    :param system: short name, id or :class:`PhysicsSpec` of one of the seven systems.
+    :param system: short name, id or :class:`PhysicsSpec` of one of the seven systems, or the id of a Gymnasium task
+        whose closed forms give its coordinates (``TaskFunctions.coordinates``: ``"Pendulum-v1"``).
     :param env: any Gymnasium env with Box observations and actions and a ``dt`` (MuJoCo envs have one).
     :param kwargs: the model's hyperparameters, on top of the name's preset.
     """
     cls, preset = world_model_class(name)
     spec: PhysicsSpec | None = None
     if system is not None:
-        spec = system if isinstance(system, PhysicsSpec) else get_physics_spec(system)
+        spec = _spec_of(system)
         obs_dim, act_dim, dt = spec.obs_dim, spec.act_dim, spec.dt
     elif env is not None:
         obs_dim, act_dim, dt, spec = _from_env(env)
+        if spec is None and cls.needs_physics_spec:
+            spec = _task_coordinates(env)
     if obs_dim is None or act_dim is None or dt is None:
         raise ValueError("make_world_model needs system=, env=, or all of obs_dim=, act_dim= and dt=")
     if cls.needs_physics_spec and spec is None:
         others = ", ".join(n for n, (c, _) in WORLD_MODELS.items() if not c.needs_physics_spec)
+        tasks = ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
         raise WorldModelUnavailableError(
             f"{name} needs the system's generalized coordinates, actuated coordinates and action scale "
-            f"(a PhysicsSpec), which only the seven sb3_achgn systems provide. Models that run anywhere: {others}."
+            f"(a PhysicsSpec), which the seven sb3_achgn systems and {tasks} provide (system= or env=). "
+            f"Models that run anywhere: {others}."
         )
     model = cls(obs_dim, act_dim, dt, physics_spec=spec, **{**preset, **kwargs})
     model.name = name  # the registry name, which `config` records (one class serves several names)
