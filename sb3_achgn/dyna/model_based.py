@@ -39,7 +39,7 @@ from sb3_achgn.world_models import (
     make_world_model,
 )
 from sb3_achgn.world_models.pixels import CHANNELS, PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
-from sb3_achgn.world_models.registry import world_model_class
+from sb3_achgn.world_models.registry import task_coordinates, world_model_class
 
 SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")
 MODEL_MAX_HOLDOUT = 1000
@@ -206,10 +206,10 @@ class WorldModelMixin(DynaArchiveMixin):
     def _world_model_spec(self, spec: PhysicsSpec | None) -> PhysicsSpec | None:
         """The spec the world model is built with: the system's; on a Gymnasium task, its coordinates
         (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a spec (the LNN), else None."""
-        if spec is not None or self._task is None or self._task.coordinates is None:
+        if spec is not None or self._task is None:  # a system, or frames (no task functions)
             return spec
         cls = self.world_model_class or world_model_class(self.world_model_name)[0]
-        return self._task.coordinates if cls.needs_physics_spec else None
+        return task_coordinates(cls, self._task.env_id)
 
     def _setup_model(self) -> None:
         super()._setup_model()

@@ -48,9 +48,10 @@ def _from_env(env: gym.Env) -> tuple[int, int, float, PhysicsSpec | None]:
     return obs_dim, act_dim, dt, getattr(unwrapped, "physics_spec", None)
 
 
-def _task_coordinates(env: gym.Env) -> PhysicsSpec | None:
-    """A Gymnasium task's coordinates (``TaskFunctions.coordinates``, e.g. Pendulum-v1's), by its id, else None."""
-    task = task_functions(env.spec.id if env.spec is not None else None)
+def task_coordinates(cls: type[WorldModel], env_id: str | None) -> PhysicsSpec | None:
+    """A Gymnasium task's coordinates (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model class that
+    needs a :class:`PhysicsSpec` (``needs_physics_spec``: the LNN); None for any other class or task."""
+    task = task_functions(env_id) if cls.needs_physics_spec else None
     return task.coordinates if task is not None else None
 
 
@@ -89,8 +90,8 @@ def make_world_model(
         obs_dim, act_dim, dt = spec.obs_dim, spec.act_dim, spec.dt
     elif env is not None:
         obs_dim, act_dim, dt, spec = _from_env(env)
-        if spec is None and cls.needs_physics_spec:
-            spec = _task_coordinates(env)
+        if spec is None:
+            spec = task_coordinates(cls, env.spec.id if env.spec is not None else None)
     if obs_dim is None or act_dim is None or dt is None:
         raise ValueError("make_world_model needs system=, env=, or all of obs_dim=, act_dim= and dt=")
     if cls.needs_physics_spec and spec is None:
