@@ -212,8 +212,9 @@ def force_gradient_ratio(
 
     At each observation's encoded latent state s = (q, p), both are the momentum change of one latent step (eq. 3:
     p' = p - dt dH/dq + A(x, a), the force without a dt): A(x, 0) with x the model's decoded observation (its
-    ``decoder(s)``, in normalized units, as in the step) and the zero action, and dt dH/dq with dt the latent time
-    step. dH/dq is taken by autograd through ``model.hamiltonian``, the H at zero action.
+    ``decode_normalized(s)``, else ``decoder(s)``, in normalized units, as in the step) and the zero action, and
+    dt dH/dq with dt the latent time step. dH/dq is taken by autograd through ``model.hamiltonian``, the H at
+    zero action.
 
     :param model: a Hamiltonian-family world model; without an action embedding (HGN, INP-HGN) the force is 0.
     :param observations: raw observations ``(..., obs_dim)``, e.g. a dataset's, for a model that encodes one frame;
@@ -242,7 +243,10 @@ def force_gradient_ratio(
         for batch in frames.split(batch_size):
             with th.no_grad():
                 latent = model.encode(batch)
-                force = model.force(model.decoder(latent), latent.new_zeros(len(latent), act_dim))
+                decoded = (
+                    model.decode_normalized(latent) if hasattr(model, "decode_normalized") else model.decoder(latent)
+                )
+                force = model.force(decoded, latent.new_zeros(len(latent), act_dim))
             if force is not None:
                 force_sum += float(force.norm(dim=-1).sum())
             with th.enable_grad():

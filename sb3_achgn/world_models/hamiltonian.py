@@ -104,6 +104,55 @@ class HamiltonianMLP(nn.Module):
         return grad
 
 
+class MechanicalHamiltonian(nn.Module):
+    """H(q, p) = |A(q) p|^2 / 2 + V(q): a kinetic energy quadratic and positive semi-definite in the momenta
+    (mass matrix M(q)^-1 = A(q)^T A(q)) plus a potential, the form of every mechanical system's energy.
+
+    Even in p (H(q, -p) = H(q, p)) and convex in p by construction. A(q) ``(n, n)`` is an MLP's output, V(q) a
+    :class:`HamiltonianMLP`; extra trailing inputs (INP-HGN's action) enter both beside q. dH/dx comes from
+    autograd (:func:`autograd_input_gradient`), differentiable for training.
+
+    :param latent_dim: n, the size of q and of p.
+    :param extra_dim: trailing inputs beside (q, p) (0, or INP-HGN's act_dim).
+    :param hidden_sizes: widths of both networks.
+    :param activation: one of :data:`ACTIVATIONS`.
+    """
+
+    def __init__(
+        self,
+        latent_dim: int,
+        extra_dim: int = 0,
+        hidden_sizes: tuple[int, ...] = (128, 128),
+        activation: str = "softplus",
+    ) -> None:
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.potential = HamiltonianMLP(latent_dim + extra_dim, hidden_sizes, activation)
+        self._act = ACTIVATIONS[activation][0]
+        sizes = (latent_dim + extra_dim, *hidden_sizes)
+        self.factor_hidden = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(sizes))
+        self.factor_out = nn.Linear(sizes[-1], latent_dim * latent_dim)
+
+    def factor(self, configuration: th.Tensor) -> th.Tensor:
+        """A(q) ``(..., n, n)`` at ``(..., n [+ extra])``."""
+        h = configuration
+        for layer in self.factor_hidden:
+            h = self._act(layer(h))
+        return self.factor_out(h).unflatten(-1, (self.latent_dim, self.latent_dim))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """H(x): ``(..., 2n [+ extra]) -> (...)``."""
+        n = self.latent_dim
+        q, p, extra = x[..., :n], x[..., n : 2 * n], x[..., 2 * n :]
+        configuration = th.cat([q, extra], -1)
+        velocity = (self.factor(configuration) @ p[..., None]).squeeze(-1)  # A(q) p: (..., n)
+        return 0.5 * (velocity**2).sum(-1) + self.potential(configuration)
+
+    def gradient(self, x: th.Tensor) -> th.Tensor:
+        """dH/dx ``(..., 2n [+ extra])``."""
+        return autograd_input_gradient(self, x)
+
+
 def autograd_input_gradient(function: Callable[[th.Tensor], th.Tensor], x: th.Tensor) -> th.Tensor:
     """Reference dH/dx by ``torch.autograd.grad(create_graph=True)``, differentiable like the hand-written one."""
     if not x.requires_grad:

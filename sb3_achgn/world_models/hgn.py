@@ -9,6 +9,8 @@ One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names i
 ``inp_hgn``     no A_zeta; the Hamiltonian sees the action, H(q, p, a)
 ``achgn_paper`` / ``achgn_star_paper``: AC-HGN and AC-HGN* in the paper's own form, A_zeta(x_t, a_t) as in eq. 3
                 and absolute decoding (the Table 2 fidelity rows)
+``achgn_mech`` / ``achgn_star_mech``: AC-HGN and AC-HGN* with a mechanical Hamiltonian (kinetic plus potential
+                energy) and the time-reversal symmetry built in (``hamiltonian_form``, ``time_reversal``)
 ``achgn_poiss`` / ``achgn_act`` / ``achgn_contr`` / ``achgn_all``: AC-HGN with the Poisson, action-norm,
                 contrastive, or all three constraints switched on
 ==============  ==================================================================================
@@ -25,7 +27,7 @@ from torch.nn import functional as F
 from sb3_achgn.envs.systems import PhysicsSpec
 from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.geco import GECO
-from sb3_achgn.world_models.hamiltonian import HamiltonianMLP, autograd_input_gradient
+from sb3_achgn.world_models.hamiltonian import HamiltonianMLP, MechanicalHamiltonian, autograd_input_gradient
 from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
@@ -80,6 +82,13 @@ class HamiltonianGenerativeNetwork(WorldModel):
     :param hamiltonian_sizes: widths of the Hamiltonian MLP.
     :param activation: activation of the encoder, transformer, decoder and action embedding.
     :param hamiltonian_activation: a smooth activation of the Hamiltonian (see ``hamiltonian.ACTIVATIONS``).
+    :param hamiltonian_form: ``"mlp"`` (the paper's: any scalar network H(q, p)) or ``"mechanical"``
+        (:class:`~sb3_achgn.world_models.hamiltonian.MechanicalHamiltonian`: H = |A(q) p|^2 / 2 + V(q), a kinetic
+        energy quadratic in the momenta plus a potential; its gradient comes from autograd, a second graph per
+        step, so training costs more than with the MLP's hand-written gradient). A conserved H need only be some
+        function of the energy, F(E), on each region of the phase space (oscillations, rotations one way, the
+        other way); a kinetic energy that grows with |p| makes F increase on all of them (docs/world_models.md,
+        "Mechanical structure").
     :param action_mode: ``"embedding"`` (AC-HGN: a force on the momenta), ``"hamiltonian"`` (INP-HGN: H(q, p, a))
         or ``"none"`` (HGN).
     :param action_embedding: the form of AC-HGN's action force: ``"zero_force"``, ``"paper"`` or ``"affine"``.
@@ -103,6 +112,12 @@ class HamiltonianGenerativeNetwork(WorldModel):
     :param k_contrastive: k_C (paper's Table 1).
     :param geco_kwargs: keyword arguments of :class:`GECO` (alpha, nu, lambda_init, lambda_min, lambda_max).
     :param n_encoder_frames: observations the encoder sees.
+    :param time_reversal: build in the time-reversal symmetry of mechanical motion (a motion played backwards with
+        its velocities negated is a motion): H(q, -p) = H(q, p), the encoder maps R x (the observation with its
+        velocities negated) to (q, -p) and the decoder maps back, and the action force is even, F(R x, a) = F(x, a).
+        Each network f is averaged with its mirror image, (f(s) + R f(R s)) / 2, so every pass costs two. It ties
+        the learned H of a motion to that of its mirror image (a clockwise rotation to the counter-clockwise one
+        of the same energy). Needs the observation layout (``physics_spec``) and one encoder frame.
     """
 
     name = "achgn"
@@ -119,6 +134,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
         hamiltonian_sizes: tuple[int, ...] = (128, 128),
         activation: str = "silu",
         hamiltonian_activation: str = "softplus",
+        hamiltonian_form: str = "mlp",
         action_mode: str = "embedding",
         action_embedding: str = "zero_force",
         decoding: str = "delta",
@@ -137,6 +153,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
         k_contrastive: float = 1e-5,
         geco_kwargs: dict[str, float] | None = None,
         n_encoder_frames: int = 1,
+        time_reversal: bool = False,
     ) -> None:
         super().__init__(obs_dim, act_dim, dt, physics_spec, n_encoder_frames)
         if action_mode not in ("embedding", "hamiltonian", "none"):
@@ -146,20 +163,29 @@ class HamiltonianGenerativeNetwork(WorldModel):
             raise ValueError(f"action_embedding must be one of {valid}, got {action_embedding!r}")
         if decoding not in ("absolute", "delta"):
             raise ValueError(f"decoding must be 'absolute' or 'delta', got {decoding!r}")
+        if hamiltonian_form not in ("mlp", "mechanical"):
+            raise ValueError(f"hamiltonian_form must be 'mlp' or 'mechanical', got {hamiltonian_form!r}")
         if hamiltonian_gradient not in ("analytic", "autograd"):
             raise ValueError(f"hamiltonian_gradient must be 'analytic' or 'autograd', got {hamiltonian_gradient!r}")
         if integrator not in INTEGRATORS:
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
         if (action_norm and action_mode != "embedding") or (contrastive and n_encoder_frames != 1):
             raise ValueError("the action-norm constraint needs action_mode='embedding'; contrastive needs 1 frame")
+        if time_reversal and (physics_spec is None or n_encoder_frames != 1):
+            raise ValueError(
+                "time_reversal=True needs the system's observation layout and one encoder frame: build the model "
+                "with system= (one of the seven systems) or physics_spec=, and n_encoder_frames=1"
+            )
         self._record_config(
             latent_dim=latent_dim, hidden_sizes=hidden_sizes, hamiltonian_sizes=hamiltonian_sizes,
-            activation=activation, hamiltonian_activation=hamiltonian_activation, action_mode=action_mode,
+            activation=activation, hamiltonian_activation=hamiltonian_activation, hamiltonian_form=hamiltonian_form,
+            action_mode=action_mode,
             action_embedding=action_embedding, decoding=decoding, learn_dt=learn_dt, dt_init=dt_init,
             time_scale=time_scale, action_init_scale=action_init_scale, integrator=integrator,
             hamiltonian_gradient=hamiltonian_gradient, k_reconstruction=k_reconstruction, poisson=poisson,
             k_poisson=k_poisson, action_norm=action_norm, k_action=k_action, contrastive=contrastive,
             k_contrastive=k_contrastive, geco_kwargs=geco_kwargs, n_encoder_frames=n_encoder_frames,
+            time_reversal=time_reversal,
         )  # fmt: skip
         self.latent_dim, self.action_mode, self.integrator = latent_dim, action_mode, integrator
         self.time_scale = time_scale
@@ -177,7 +203,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
         self.transformer = mlp(2 * n, 2 * n, hidden, activation)
         self.decoder = mlp(2 * n, obs_dim, hidden, activation)
         extra = act_dim if action_mode == "hamiltonian" else 0
-        self.hamiltonian_net = HamiltonianMLP(2 * n + extra, tuple(hamiltonian_sizes), hamiltonian_activation)
+        if hamiltonian_form == "mechanical":
+            self.hamiltonian_net = MechanicalHamiltonian(n, extra, tuple(hamiltonian_sizes), hamiltonian_activation)
+        else:
+            self.hamiltonian_net = HamiltonianMLP(2 * n + extra, tuple(hamiltonian_sizes), hamiltonian_activation)
         self.action_net: nn.Sequential | None = None
         if action_mode == "embedding":
             # A_zeta(x, a) in R^n, or G_zeta(x) in R^{n x act_dim} for the affine form
@@ -192,6 +221,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
         else:
             self.raw_dt = None
         self.geco = GECO(tuple(self.thresholds), **(geco_kwargs or {}))
+        self.time_reversal, self.hamiltonian_form = time_reversal, hamiltonian_form
+        if time_reversal:  # +1 on positions, -1 on velocities: R x in raw units (obs_dim,)
+            signs = th.tensor([-1.0 if entry.kind == "velocity" else 1.0 for entry in physics_spec.observation_layout])
+            self.register_buffer("reversal_signs", signs)
 
     # -- pieces --------------------------------------------------------------------------------------------------
     @property
@@ -199,17 +232,66 @@ class HamiltonianGenerativeNetwork(WorldModel):
         """dt of the latent dynamics: the environment's, or the learned one (always > 0)."""
         return F.softplus(self.raw_dt) if self.raw_dt is not None else self.dt * self.time_scale
 
+    def reverse_latent(self, latent: th.Tensor) -> th.Tensor:
+        """(q, p) -> (q, -p) ``(..., 2n)``: time reversal in the latent phase space (extra trailing entries, such as
+        INP-HGN's action, are kept)."""
+        n = self.latent_dim
+        return th.cat([latent[..., :n], -latent[..., n : 2 * n], latent[..., 2 * n :]], -1)
+
+    def reverse_observation(self, x_normalized: th.Tensor) -> th.Tensor:
+        """R x ``(..., obs_dim)``, the velocities negated, for normalized observations (in raw units R is a sign)."""
+        return self.normalize_obs(self.denormalize_obs(x_normalized) * self.reversal_signs)
+
     def _encoder_stats(self, frames_normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         # (B, k, obs_dim) -> (B, k * obs_dim) -> mean and log-variance, each (B, 2n)
         stats = self.encoder(frames_normalized.flatten(1))
         mean, log_var = stats.chunk(2, -1)
+        if self.time_reversal:  # mean(R x) = (m_q, -m_p), var(R x) = var(x): average the two readings
+            reversed_mean, reversed_log_var = self.encoder(
+                self.reverse_observation(frames_normalized).flatten(1)
+            ).chunk(2, -1)
+            mean = 0.5 * (mean + self.reverse_latent(reversed_mean))
+            log_var = 0.5 * (log_var + reversed_log_var)
         return mean, log_var.clamp(-10.0, 5.0)
+
+    def _transform(self, z: th.Tensor) -> th.Tensor:
+        """f_psi(z) -> s ``(B, 2n)``; with time reversal f(R z) = R f(z) by construction."""
+        s = self.transformer(z)
+        if self.time_reversal:
+            s = 0.5 * (s + self.reverse_latent(self.transformer(self.reverse_latent(z))))
+        return s
+
+    def decode_normalized(self, latent: th.Tensor) -> th.Tensor:
+        """d_theta(s) ``(..., obs_dim)`` in normalized units; with time reversal d(R s) = R d(s) by construction."""
+        x = self.decoder(latent)
+        if self.time_reversal:
+            x = 0.5 * (x + self.reverse_observation(self.decoder(self.reverse_latent(latent))))
+        return x
+
+    def _hamiltonian_gradient(self, inputs: th.Tensor) -> th.Tensor:
+        """dH/d(inputs) ``(B, 2n [+ act_dim])``; with time reversal, of H(q, p) + H(q, -p) halved."""
+
+        def gradient(x: th.Tensor) -> th.Tensor:
+            if self.hamiltonian_gradient == "analytic":
+                return self.hamiltonian_net.gradient(x)
+            return autograd_input_gradient(self.hamiltonian_net, x)
+
+        grad = gradient(inputs)
+        if self.time_reversal and self.hamiltonian_form == "mlp":  # d/dp of H(q, -p) is -(dH/dp)(q, -p)
+            grad = 0.5 * (grad + self.reverse_latent(gradient(self.reverse_latent(inputs))))
+        return grad
 
     def force(self, x_normalized: th.Tensor, action: th.Tensor) -> th.Tensor | None:
         """The action's force on the momenta ``(B, n)`` at the normalized observation x_t ``(B, obs_dim)`` and the
         raw action ``(B, act_dim)``; None without an action embedding (HGN, INP-HGN)."""
         if self.action_net is None:
             return None
+        if self.time_reversal:  # a force is even under time reversal: F(R x, a) = F(x, a)
+            reversed_force = self._force(self.reverse_observation(x_normalized), action)
+            return 0.5 * (self._force(x_normalized, action) + reversed_force)
+        return self._force(x_normalized, action)
+
+    def _force(self, x_normalized: th.Tensor, action: th.Tensor) -> th.Tensor:
         if self.action_embedding_form == "affine":
             # (B, n * act_dim) -> (B, n, act_dim) @ (B, act_dim, 1) -> (B, n)
             gain = self.action_net(x_normalized).unflatten(-1, (self.latent_dim, self.act_dim))
@@ -225,21 +307,21 @@ class HamiltonianGenerativeNetwork(WorldModel):
         if self.action_mode == "hamiltonian":
             zero = self.normalize_act(latent.new_zeros(*latent.shape[:-1], self.act_dim))
             latent = th.cat([latent, zero], -1)
-        return self.hamiltonian_net(latent)
+        value = self.hamiltonian_net(latent)
+        if self.time_reversal and self.hamiltonian_form == "mlp":  # the mechanical form is even in p already
+            value = 0.5 * (value + self.hamiltonian_net(self.reverse_latent(latent)))
+        return value
 
     def _step_normalized(self, s: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One latent step from s (B, 2n); also returns the decoded normalized observation x_t (B, obs_dim)."""
-        x_t = self.decoder(s)
+        x_t = self.decode_normalized(s)
         a = self.normalize_act(action)
         q, p = s.split(self.latent_dim, -1)
 
         def gradient(q: th.Tensor, p: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
             inputs = [q, p, a] if self.action_mode == "hamiltonian" else [q, p]
             # (B, 2n [+ act_dim]) -> dH/d(inputs); the action's derivative is not used
-            if self.hamiltonian_gradient == "analytic":
-                grad = self.hamiltonian_net.gradient(th.cat(inputs, -1))
-            else:
-                grad = autograd_input_gradient(self.hamiltonian_net, th.cat(inputs, -1))
+            grad = self._hamiltonian_gradient(th.cat(inputs, -1))
             return grad[..., : self.latent_dim], grad[..., self.latent_dim : 2 * self.latent_dim]
 
         force = self.force(x_t, action)
@@ -254,20 +336,20 @@ class HamiltonianGenerativeNetwork(WorldModel):
             s, x_t = self._step_normalized(s, actions[:, t])
             states.append(s)
             decoded.append(x_t)
-        decoded.append(self.decoder(s))
+        decoded.append(self.decode_normalized(s))
         return th.stack(states, 1), th.stack(decoded, 1)
 
     # -- the contract --------------------------------------------------------------------------------------------
     def encode(self, observations: th.Tensor) -> th.Tensor:
         """The mean of q_phi(z | x) through the transformer: deterministic, as used for prediction."""
         mean, _ = self._encoder_stats(self.normalize_obs(self._frames(observations)))
-        return self.transformer(mean)
+        return self._transform(mean)
 
     def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
         return self._step_normalized(latent, action)[0]
 
     def decode(self, latent: th.Tensor) -> th.Tensor:
-        return self.denormalize_obs(self.decoder(latent))
+        return self.denormalize_obs(self.decode_normalized(latent))
 
     def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         # One decoder pass per state: the step needs the decoded observation anyway.
@@ -283,7 +365,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
         target = self.normalize_obs(observations[:, k - 1 :])  # (B, T + 2 - k, obs_dim)
         mean, log_var = self._encoder_stats(self.normalize_obs(observations[:, :k]))
         z = mean + th.randn_like(mean) * (0.5 * log_var).exp() if self.training else mean
-        states, decoded = self._unroll(self.transformer(z), actions[:, k - 1 :])
+        states, decoded = self._unroll(self._transform(z), actions[:, k - 1 :])
         kl = 0.5 * (mean**2 + log_var.exp() - 1.0 - log_var).sum(-1).mean()
         error = decoded - target
         constraints = {
@@ -301,7 +383,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
             # Encode every true observation of the window: (B, T, obs_dim) -> (B * T, 2n) -> (B, T, 2n)
             batch, steps = observations.shape[0], observations.shape[1] - 1
             encoded_mean, _ = self._encoder_stats(self.normalize_obs(observations[:, 1:]).reshape(-1, 1, self.obs_dim))
-            encoded = self.transformer(encoded_mean).reshape(batch, steps, -1)
+            encoded = self._transform(encoded_mean).reshape(batch, steps, -1)
             gap = (encoded - states[:, 1:]).norm(dim=-1).mean()
             constraints["contrastive"] = gap - self.thresholds["contrastive"]
         loss, metrics = self.geco(kl, constraints)
@@ -319,6 +401,11 @@ register_world_model("inp_hgn", HamiltonianGenerativeNetwork, action_mode="hamil
 register_world_model("achgn_paper", HamiltonianGenerativeNetwork, action_embedding="paper", decoding="absolute")
 register_world_model(
     "achgn_star_paper", HamiltonianGenerativeNetwork, learn_dt=True, action_embedding="paper", decoding="absolute"
+)
+# Mechanical structure built in: H = |A(q) p|^2 / 2 + V(q) and the time-reversal symmetry (docs/world_models.md).
+register_world_model("achgn_mech", HamiltonianGenerativeNetwork, hamiltonian_form="mechanical", time_reversal=True)
+register_world_model(
+    "achgn_star_mech", HamiltonianGenerativeNetwork, learn_dt=True, hamiltonian_form="mechanical", time_reversal=True
 )
 register_world_model("achgn_poiss", HamiltonianGenerativeNetwork, poisson=True)
 register_world_model("achgn_act", HamiltonianGenerativeNetwork, action_norm=True)
