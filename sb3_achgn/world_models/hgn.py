@@ -19,6 +19,7 @@ One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names i
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch as th
 from torch import nn
@@ -222,6 +223,8 @@ class HamiltonianGenerativeNetwork(WorldModel):
             self.raw_dt = None
         self.geco = GECO(tuple(self.thresholds), **(geco_kwargs or {}))
         self.time_reversal, self.hamiltonian_form = time_reversal, hamiltonian_form
+        # The mechanical form is even in p already; the MLP's H is made so by averaging with H(q, -p).
+        self._mirror_hamiltonian = time_reversal and hamiltonian_form == "mlp"
         if time_reversal:  # +1 on positions, -1 on velocities: R x in raw units (obs_dim,)
             signs = th.tensor([-1.0 if entry.kind == "velocity" else 1.0 for entry in physics_spec.observation_layout])
             self.register_buffer("reversal_signs", signs)
@@ -242,6 +245,18 @@ class HamiltonianGenerativeNetwork(WorldModel):
         """R x ``(..., obs_dim)``, the velocities negated, for normalized observations (in raw units R is a sign)."""
         return self.normalize_obs(self.denormalize_obs(x_normalized) * self.reversal_signs)
 
+    @staticmethod
+    def _mirror_average(
+        function: Callable[[th.Tensor], th.Tensor],
+        x: th.Tensor,
+        reverse_input: Callable[[th.Tensor], th.Tensor],
+        reverse_output: Callable[[th.Tensor], th.Tensor] | None = None,
+    ) -> th.Tensor:
+        """(f(x) + R_out f(R_in x)) / 2: ``function`` made equivariant (or, without ``reverse_output``, invariant)
+        under time reversal."""
+        direct, mirrored = function(x), function(reverse_input(x))
+        return 0.5 * (direct + (mirrored if reverse_output is None else reverse_output(mirrored)))
+
     def _encoder_stats(self, frames_normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         # (B, k, obs_dim) -> (B, k * obs_dim) -> mean and log-variance, each (B, 2n)
         stats = self.encoder(frames_normalized.flatten(1))
@@ -256,17 +271,15 @@ class HamiltonianGenerativeNetwork(WorldModel):
 
     def _transform(self, z: th.Tensor) -> th.Tensor:
         """f_psi(z) -> s ``(B, 2n)``; with time reversal f(R z) = R f(z) by construction."""
-        s = self.transformer(z)
         if self.time_reversal:
-            s = 0.5 * (s + self.reverse_latent(self.transformer(self.reverse_latent(z))))
-        return s
+            return self._mirror_average(self.transformer, z, self.reverse_latent, self.reverse_latent)
+        return self.transformer(z)
 
     def decode_normalized(self, latent: th.Tensor) -> th.Tensor:
         """d_theta(s) ``(..., obs_dim)`` in normalized units; with time reversal d(R s) = R d(s) by construction."""
-        x = self.decoder(latent)
         if self.time_reversal:
-            x = 0.5 * (x + self.reverse_observation(self.decoder(self.reverse_latent(latent))))
-        return x
+            return self._mirror_average(self.decoder, latent, self.reverse_latent, self.reverse_observation)
+        return self.decoder(latent)
 
     def _hamiltonian_gradient(self, inputs: th.Tensor) -> th.Tensor:
         """dH/d(inputs) ``(B, 2n [+ act_dim])``; with time reversal, of H(q, p) + H(q, -p) halved."""
@@ -276,10 +289,9 @@ class HamiltonianGenerativeNetwork(WorldModel):
                 return self.hamiltonian_net.gradient(x)
             return autograd_input_gradient(self.hamiltonian_net, x)
 
-        grad = gradient(inputs)
-        if self.time_reversal and self.hamiltonian_form == "mlp":  # d/dp of H(q, -p) is -(dH/dp)(q, -p)
-            grad = 0.5 * (grad + self.reverse_latent(gradient(self.reverse_latent(inputs))))
-        return grad
+        if self._mirror_hamiltonian:  # d/dp of H(q, -p) is -(dH/dp)(q, -p)
+            return self._mirror_average(gradient, inputs, self.reverse_latent, self.reverse_latent)
+        return gradient(inputs)
 
     def force(self, x_normalized: th.Tensor, action: th.Tensor) -> th.Tensor | None:
         """The action's force on the momenta ``(B, n)`` at the normalized observation x_t ``(B, obs_dim)`` and the
@@ -287,6 +299,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
         if self.action_net is None:
             return None
         if self.time_reversal:  # a force is even under time reversal: F(R x, a) = F(x, a)
+            # the mirrored pass first: the order the committed results ran with (gradients equal bit for bit)
             reversed_force = self._force(self.reverse_observation(x_normalized), action)
             return 0.5 * (self._force(x_normalized, action) + reversed_force)
         return self._force(x_normalized, action)
@@ -307,10 +320,9 @@ class HamiltonianGenerativeNetwork(WorldModel):
         if self.action_mode == "hamiltonian":
             zero = self.normalize_act(latent.new_zeros(*latent.shape[:-1], self.act_dim))
             latent = th.cat([latent, zero], -1)
-        value = self.hamiltonian_net(latent)
-        if self.time_reversal and self.hamiltonian_form == "mlp":  # the mechanical form is even in p already
-            value = 0.5 * (value + self.hamiltonian_net(self.reverse_latent(latent)))
-        return value
+        if self._mirror_hamiltonian:
+            return self._mirror_average(self.hamiltonian_net, latent, self.reverse_latent)
+        return self.hamiltonian_net(latent)
 
     def _step_normalized(self, s: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One latent step from s (B, 2n); also returns the decoded normalized observation x_t (B, obs_dim)."""
