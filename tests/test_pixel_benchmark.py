@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 
 from sb3_achgn.benchmarks import pixels
+from sb3_achgn.world_models import load_world_model
 from sb3_achgn.world_models.pixels import frames_to_observations
 
 
@@ -63,3 +64,16 @@ def test_the_same_seed_gives_the_same_numbers(runs) -> None:
 def test_unknown_models_are_refused_with_the_valid_names() -> None:
     with pytest.raises(SystemExit, match="valid: pixel_achgn, pixel_hgn, pixel_dnn"):
         pixels.main(["--models", "pixel_lnn"])
+
+
+def test_a_model_can_take_its_own_encoder_beside_the_protocols(tmp_path) -> None:
+    args = [*ARGS, "--models", "pixel_achgn,pixel_dnn:stacked", "--encoder", "per_frame", "--output", str(tmp_path)]
+    pixels.main(args)
+    assert list(pd.read_csv(tmp_path / "results.csv")["model"]) == [pixels.STATIC, "pixel_achgn", "pixel_dnn:stacked"]
+    saved = {
+        name: load_world_model(tmp_path / "models" / f"pendulum_{name}.pt").config["kwargs"]["encoder"]
+        for name in ("pixel_achgn", "pixel_dnn-stacked")
+    }
+    assert saved == {"pixel_achgn": "per_frame", "pixel_dnn-stacked": "stacked"}
+    with pytest.raises(SystemExit, match="write name:encoder with one of stacked, per_frame"):
+        pixels.main(["--models", "pixel_dnn:stack"])

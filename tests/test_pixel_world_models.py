@@ -155,3 +155,72 @@ def test_bad_input_is_refused_with_the_fix() -> None:
         model.loss(observations, actions)
     with pytest.raises(ValueError, match="at least 2 actions"):
         model.rollout(observations[:, :3], actions[:, :1])
+
+
+def test_the_per_frame_encoder_reads_positions_from_the_last_frame_and_momenta_from_the_motion() -> None:
+    model = _model("pixel_achgn", encoder="per_frame")
+    model.eval()
+    n = model.latent_dim
+    observations, _ = _window()
+    seeds = observations[:, :3]
+    latent = model.encode(seeds)
+    # The positions are the single-frame encoder's at the last frame: the earlier frames do not move them ...
+    other = seeds.clone()
+    other[:, :2] = th.rand_like(other[:, :2])
+    assert th.equal(model.encode(other)[:, :n], latent[:, :n])
+    assert th.allclose(latent[:, :n], model.encoder(seeds[:, 2:3]).chunk(2, -1)[0], atol=1e-6)
+    # ... and reach the momenta only through their own positions: a still chain (k copies of a frame) gives the
+    # momentum network zero rates
+    still = seeds[:, 2:3].expand(-1, 3, -1)
+    expected = model.momentum_encoder(th.cat([latent[:, :n], th.zeros(3, 2 * n)], -1)).chunk(2, -1)[0]
+    assert th.allclose(model.encode(still)[:, n:], expected, atol=1e-6)
+    assert not th.allclose(model.encode(other)[:, n:], latent[:, n:])
+
+
+def test_the_per_frame_encoder_fits_every_seed_frame_from_its_own_positions() -> None:
+    model = _model("pixel_achgn", encoder="per_frame")
+    model.eval()  # no sampling: the loss is a function of the frames
+    observations, actions = _window()
+    metrics = model.loss(observations, actions)[1]
+    n = model.latent_dim
+    with th.no_grad():
+        positions = model.encoder(observations.reshape(-1, 1, model.obs_dim)).chunk(2, -1)[0]
+        seeds = model.decoder(positions).unflatten(0, observations.shape[:2])[:, :2]  # seed frames 0 and 1
+        unrolled = model._unroll(model.encode(observations[:, :3]), actions[:, 2:], clip=False)
+    assert positions.shape[-1] == n
+    expected = ((th.cat([seeds, unrolled], 1) - observations) ** 2).mean()
+    assert float(metrics["pixel_mse"]) == pytest.approx(float(expected), rel=1e-5)
+    # The DNN decodes from the whole state, so it has no seed positions to draw from: only the unroll is fitted
+    dnn = _model("pixel_dnn", encoder="per_frame")
+    dnn.eval()
+    with th.no_grad():
+        unrolled = dnn._unroll(dnn.encode(observations[:, :3]), actions[:, 2:], clip=False)
+    expected = ((unrolled - observations[:, 2:]) ** 2).mean()
+    assert float(dnn.loss(observations, actions)[1]["pixel_mse"]) == pytest.approx(float(expected), rel=1e-5)
+
+
+@pytest.mark.parametrize("name", list(PIXEL_WORLD_MODELS))
+def test_a_per_frame_model_saves_and_loads(name: str, tmp_path) -> None:
+    model = _model(name, encoder="per_frame")
+    observations, actions = _window()
+    path = save_world_model(model, tmp_path / "model.pt")
+    loaded = load_world_model(path, name=name, system="pendulum")
+    assert loaded.config["kwargs"]["encoder"] == "per_frame"
+    model.eval(), loaded.eval()
+    assert th.equal(loaded.rollout(observations, actions), model.rollout(observations, actions))
+    # A checkpoint written before the option existed (no "encoder" in its config) loads with the stacked encoder
+    older = _model(name)
+    payload = th.load(save_world_model(older, tmp_path / "older.pt"), weights_only=True)
+    del payload["config"]["kwargs"]["encoder"]
+    th.save(payload, tmp_path / "older.pt")
+    loaded = load_world_model(tmp_path / "older.pt", name=name)
+    assert loaded.config["kwargs"]["encoder"] == "stacked" and loaded.momentum_encoder is None
+    older.eval(), loaded.eval()
+    assert th.equal(loaded.rollout(observations, actions), older.rollout(observations, actions))
+
+
+def test_bad_encoder_settings_are_refused_with_the_fix() -> None:
+    with pytest.raises(ValueError, match="encoder must be one of stacked, per_frame"):
+        _model("pixel_achgn", encoder="frames")
+    with pytest.raises(ValueError, match="n_encoder_frames >= 2"):
+        _model("pixel_achgn", encoder="per_frame", n_encoder_frames=1)

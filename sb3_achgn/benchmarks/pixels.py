@@ -44,7 +44,7 @@ from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import WorldModelTrainer, save_world_model
 from sb3_achgn.world_models.evaluation import mean_ci95, predict
-from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model, pixel_windows
+from sb3_achgn.world_models.pixels import ENCODERS, PIXEL_WORLD_MODELS, make_pixel_world_model, pixel_windows
 
 PROG = "python -m sb3_achgn.benchmarks.pixels"
 PREDICTED_STEPS = 32
@@ -73,6 +73,9 @@ class PixelProtocol:
     """Seed frames k."""
     latent_dim: int = 4
     """n: every model's latent state has 2n numbers."""
+    encoder: str = "stacked"
+    """Every model's encoder: ``stacked`` (HGN's, the k frames as channels) or ``per_frame`` (positions from each
+    frame, momenta from their differences; see :class:`~sb3_achgn.world_models.pixels.PixelWorldModel`)."""
     window_steps: int = 12
     """Steps of a training window."""
     window_stride: int = 4
@@ -142,6 +145,13 @@ def _encode(model: Any, windows: Windows) -> np.ndarray:
     )
 
 
+def model_and_encoder(entry: str, protocol: PixelProtocol) -> tuple[str, str]:
+    """A ``--models`` entry, ``name`` or ``name:encoder`` (one model with its own encoder beside the protocol's), ->
+    the pixel model's name and its encoder."""
+    name, _, encoder = entry.partition(":")
+    return name, encoder or protocol.encoder
+
+
 def run_system(system: str, models: list[str], protocol: PixelProtocol, output: Path, progress: bool) -> dict:
     """Train and score every model on one system; returns rows, per-step errors and the frames for the figure."""
     th.set_num_threads(1)
@@ -170,11 +180,13 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
     mse, ci = mean_ci95(errors.mean(1))
     rows.append(dict(system=system, model=STATIC, pixel_mse=mse, ci95=ci, n_windows=len(test)))
     per_step[STATIC] = errors.mean(0)
-    for name in models:
+    for entry in models:
+        name, encoder = model_and_encoder(entry, protocol)
         th.manual_seed(protocol.seed)
         model = make_pixel_world_model(
-            name, system=system, frame_size=protocol.frame_size, n_encoder_frames=k, latent_dim=protocol.latent_dim
-        )
+            name, system=system, frame_size=protocol.frame_size, n_encoder_frames=k, latent_dim=protocol.latent_dim,
+            encoder=encoder,
+        )  # fmt: skip
         trainer = WorldModelTrainer(
             model,
             gradient_steps=protocol.gradient_steps,
@@ -185,7 +197,8 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
             progress_bar=progress,
         )
         result = trainer.fit(train, val)
-        save_world_model(model, output / "models" / f"{system}_{name}.pt", metadata={"protocol": asdict(protocol)})
+        saved = output / "models" / f"{system}_{entry.replace(':', '-')}.pt"
+        save_world_model(model, saved, metadata={"protocol": asdict(protocol), "encoder": encoder})
         predicted = predict(model, test, batch_size=64)
         errors = ((predicted[:, k:] - target) ** 2).mean(-1)
         mse, ci = mean_ci95(errors.mean(1))
@@ -199,7 +212,7 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
         rows.append(
             dict(
                 system=system,
-                model=name,
+                model=entry,
                 pixel_mse=mse,
                 ci95=ci,
                 n_windows=len(test),
@@ -214,8 +227,8 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
                 ms_per_step=1e3 * result.wall_clock_s / max(result.steps, 1),
             )
         )
-        per_step[name] = errors.mean(0)
-        predictions[name] = predicted[0]
+        per_step[entry] = errors.mean(0)
+        predictions[entry] = predicted[0]
     return {"rows": rows, "per_step": per_step, "predictions": predictions, "truth": test.observations[0]}
 
 
@@ -271,7 +284,8 @@ def markdown(table: pd.DataFrame, protocol: PixelProtocol, command: str, machine
         f"{protocol.frame_size} x {protocol.frame_size} RGB frames; {protocol.n_encoder_frames} seed frames, "
         f"{PREDICTED_STEPS} predicted; {protocol.n_train} training and {protocol.n_test} test trajectories of "
         f"{protocol.length} steps from whole-range initial states; {protocol.gradient_steps} gradient steps "
-        f"(batch {protocol.batch_size}, windows of {protocol.window_steps} steps), seed {protocol.seed}. "
+        f"(batch {protocol.batch_size}, windows of {protocol.window_steps} steps), {protocol.encoder} encoder, "
+        f"seed {protocol.seed}. "
         "Probe: R^2 of a ridge regression from the latent to the state observation (positions: cos/sin of the "
         "angles and the cart position; velocities) and to the positions' rates of change over the last seed step, "
         "fitted on the training windows. rho: Spearman between H and the true energy.\n\n"
@@ -285,23 +299,32 @@ def markdown(table: pd.DataFrame, protocol: PixelProtocol, command: str, machine
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     parser.add_argument("--systems", default="pendulum,cartpole", help="comma-separated systems or 'all'")
-    parser.add_argument("--models", default=",".join(PIXEL_WORLD_MODELS), help="comma-separated pixel models")
+    parser.add_argument(
+        "--models",
+        default=",".join(PIXEL_WORLD_MODELS),
+        help="comma-separated pixel models; name:encoder gives one model its own encoder (pixel_dnn:stacked)",
+    )
     parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/pixels-<time>)")
     parser.add_argument("--jobs", type=int, default=1, help="systems trained in parallel processes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     for name, value in asdict(PixelProtocol()).items():
-        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+        choices = ENCODERS if name == "encoder" else None
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value, choices=choices)
     return parser
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = _parser().parse_args(argv)
     models = [name.strip() for name in args.models.split(",") if name.strip()]
-    unknown = [name for name in models if name not in PIXEL_WORLD_MODELS]
+    protocol = PixelProtocol(**{name: getattr(args, name) for name in asdict(PixelProtocol())})
+    chosen = [model_and_encoder(entry, protocol) for entry in models]
+    unknown = [name for name, _ in chosen if name not in PIXEL_WORLD_MODELS]
     if unknown:
         raise SystemExit(f"{PROG}: unknown pixel models {unknown}; valid: {', '.join(PIXEL_WORLD_MODELS)}")
+    wrong = [entry for entry, (_, encoder) in zip(models, chosen, strict=True) if encoder not in ENCODERS]
+    if wrong:
+        raise SystemExit(f"{PROG}: unknown encoders in {wrong}; write name:encoder with one of {', '.join(ENCODERS)}")
     systems = parse_systems(args.systems)
-    protocol = PixelProtocol(**{name: getattr(args, name) for name in asdict(PixelProtocol())})
     output = args.output or default_output("pixels")
     output.mkdir(parents=True, exist_ok=True)
     progress = show_progress() and not args.no_progress

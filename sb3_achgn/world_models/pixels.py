@@ -13,6 +13,9 @@ default) stacked frames, and windows are read as in HGN:
   entries k..T predicted open loop from the actions k-1..T-1 (the first k-1 actions happened within the seed).
 - ``loss_tensors`` on windows ``(B, T + 1, obs_dim)`` (T >= k): the same unroll from the first k frames.
 
+The encoder is HGN's by default, one network over the k frames stacked as channels (``encoder="stacked"``);
+``encoder="per_frame"`` encodes each frame alone to its positions and reads the momenta from their motion.
+
 Decoding is absolute: the delta decoding of the state models (x_0 + d(s_t) - d(s_0)) would superimpose two
 pictures of the chain. The three registered names (:data:`PIXEL_WORLD_MODELS`):
 
@@ -50,6 +53,7 @@ CHANNELS = 3
 """RGB frames."""
 
 DYNAMICS = ("hamiltonian", "mlp")
+ENCODERS = ("stacked", "per_frame")
 
 
 def frames_to_observations(frames: np.ndarray | th.Tensor) -> np.ndarray | th.Tensor:
@@ -188,6 +192,12 @@ class PixelWorldModel(WorldModel):
     :param hamiltonian_sizes: hidden widths of H (and of the DNN's latent MLP).
     :param time_scale: the latent clock runs ``time_scale`` times faster than the environment's.
     :param integrator: ``"euler"`` (the paper's) or ``"leapfrog"``.
+    :param encoder: ``"stacked"`` (HGN's: one convolutional network over the k frames stacked as channels, to the
+        latent state) or ``"per_frame"`` (one convolutional network over each frame alone, to its positions q_i;
+        the momenta from q_{k-1} and the finite differences (q_i - q_{i-1}) / dt, through an MLP). With
+        ``"per_frame"`` and Hamiltonian dynamics, whose frames are drawn from q alone, each seed frame is also
+        reconstructed from its own q_i in the loss, so the positions are fitted on every frame and the motion
+        between them is what the momenta read.
     :param k_reconstruction: GECO's threshold on the per-pixel mean squared error of the unrolled frames (the
         constraint is ``mse / k_reconstruction - 1 <= 0``).
     :param geco_kwargs: keyword arguments of :class:`GECO`.
@@ -212,6 +222,7 @@ class PixelWorldModel(WorldModel):
         hamiltonian_sizes: tuple[int, ...] = (128, 128),
         time_scale: float = 1.0,
         integrator: str = "euler",
+        encoder: str = "stacked",
         k_reconstruction: float = 2e-4,
         geco_kwargs: dict[str, float] | None = None,
     ) -> None:
@@ -224,19 +235,28 @@ class PixelWorldModel(WorldModel):
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
         if n_encoder_frames < 1:
             raise ValueError(f"n_encoder_frames must be at least 1, got {n_encoder_frames}")
+        if encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
+        if encoder == "per_frame" and n_encoder_frames < 2:
+            raise ValueError("encoder='per_frame' reads the motion between frames: pass n_encoder_frames >= 2")
         conv_widths(frame_size, conv_width)  # checks frame_size
         super().__init__(frame_size**2 * CHANNELS, act_dim, dt, physics_spec, n_encoder_frames)
         self._record_config(
             frame_size=frame_size, n_encoder_frames=n_encoder_frames, latent_dim=latent_dim, dynamics=dynamics,
             action_mode=action_mode, conv_width=conv_width, hidden_size=hidden_size,
-            hamiltonian_sizes=hamiltonian_sizes, time_scale=time_scale, integrator=integrator,
+            hamiltonian_sizes=hamiltonian_sizes, time_scale=time_scale, integrator=integrator, encoder=encoder,
             k_reconstruction=k_reconstruction, geco_kwargs=geco_kwargs,
         )  # fmt: skip
         self.frame_size, self.latent_dim, self.dynamics = frame_size, latent_dim, dynamics
         self.action_mode, self.time_scale, self.integrator = action_mode, time_scale, integrator
-        self.k_reconstruction = k_reconstruction
+        self.k_reconstruction, self.encoder_mode = k_reconstruction, encoder
         n = latent_dim
-        self.encoder = ConvEncoder(frame_size, n_encoder_frames, 2 * (2 * n), conv_width, hidden_size)
+        self.momentum_encoder: nn.Sequential | None = None
+        if encoder == "stacked":
+            self.encoder = ConvEncoder(frame_size, n_encoder_frames, 2 * (2 * n), conv_width, hidden_size)
+        else:  # positions (mean, log-variance) from each frame; momenta from the positions and their differences
+            self.encoder = ConvEncoder(frame_size, 1, 2 * n, conv_width, hidden_size)
+            self.momentum_encoder = mlp(n_encoder_frames * n, 2 * n, (hidden_size,), "silu")
         decoded_from = n if dynamics == "hamiltonian" else 2 * n
         self.decoder = ConvDecoder(frame_size, decoded_from, conv_width, hidden_size)
         sizes = tuple(hamiltonian_sizes)
@@ -263,9 +283,20 @@ class PixelWorldModel(WorldModel):
         self.act_std.copy_(actions.std(0).clamp_min(min_std))
 
     # -- pieces --------------------------------------------------------------------------------------------------
-    def _encoder_stats(self, frames: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        mean, log_var = self.encoder(frames).chunk(2, -1)
-        return mean, log_var.clamp(-10.0, 5.0)
+    def _encoder_stats(self, frames: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """Mean and log-variance of q(s | k frames) ``(B, 2n)`` each; with ``encoder="per_frame"`` also the mean
+        positions of every seed frame ``(B, k, n)`` (None with the stacked encoder)."""
+        if self.momentum_encoder is None:
+            mean, log_var = self.encoder(frames).chunk(2, -1)
+            return mean, log_var.clamp(-10.0, 5.0), None
+        batch, k = frames.shape[0], self.n_encoder_frames
+        # (B, k, obs_dim) -> (B * k, 1, obs_dim) -> (B * k, 2n) -> (B, k, n) twice
+        q_mean, q_log_var = self.encoder(frames.reshape(batch * k, 1, -1)).unflatten(0, (batch, k)).chunk(2, -1)
+        rates = (q_mean[:, 1:] - q_mean[:, :-1]) / (self.dt * self.time_scale)  # (B, k - 1, n)
+        p_mean, p_log_var = self.momentum_encoder(th.cat([q_mean[:, -1], rates.flatten(1)], -1)).chunk(2, -1)
+        mean = th.cat([q_mean[:, -1], p_mean], -1)
+        log_var = th.cat([q_log_var[:, -1], p_log_var], -1)
+        return mean, log_var.clamp(-10.0, 5.0), q_mean
 
     def hamiltonian(self, latent: th.Tensor) -> th.Tensor:
         """The learned H ``(B,)`` at latent states ``(B, 2n)`` (Hamiltonian dynamics only)."""
@@ -329,10 +360,16 @@ class PixelWorldModel(WorldModel):
 
     def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         k = self.n_encoder_frames
-        mean, log_var = self._encoder_stats(observations[:, :k])
+        mean, log_var, seed_positions = self._encoder_stats(observations[:, :k])
         latent = mean + th.randn_like(mean) * (0.5 * log_var).exp() if self.training else mean
         decoded = self._unroll(latent, actions[:, k - 1 :], clip=False)
-        error = decoded - observations[:, k - 1 :]
+        if seed_positions is not None and self.dynamics == "hamiltonian":
+            # the seed frames drawn from their own positions (B, k - 1, obs_dim), before the unrolled ones
+            seeds = self.decoder(seed_positions[:, :-1].flatten(0, 1)).unflatten(0, (latent.shape[0], k - 1))
+            decoded = th.cat([seeds, decoded], 1)
+            error = decoded - observations
+        else:
+            error = decoded - observations[:, k - 1 :]
         mse = (error**2).mean()
         kl = 0.5 * (mean**2 + log_var.exp() - 1.0 - log_var).sum(-1).mean()
         # Relative to the threshold: a frame's error is a small number (the links cover a few percent of it), and
