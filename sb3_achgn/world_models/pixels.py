@@ -249,7 +249,7 @@ class PixelWorldModel(WorldModel):
         )  # fmt: skip
         self.frame_size, self.latent_dim, self.dynamics = frame_size, latent_dim, dynamics
         self.action_mode, self.time_scale, self.integrator = action_mode, time_scale, integrator
-        self.k_reconstruction, self.encoder_mode = k_reconstruction, encoder
+        self.k_reconstruction = k_reconstruction
         n = latent_dim
         self.momentum_encoder: nn.Sequential | None = None
         if encoder == "stacked":
