@@ -1,13 +1,16 @@
 """The pixel benchmark: its linear probe against known answers, its static baseline against a computation here,
-determinism for a seed, its outputs, and clear errors."""
+determinism for a seed, several seeds, its outputs, and clear errors; and the speed benchmark's pixel section."""
 
 from __future__ import annotations
+
+import statistics
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from sb3_achgn.benchmarks import pixels
+from sb3_achgn.benchmarks.pixel_speed import bench_pixels, pixel_markdown
 from sb3_achgn.world_models import load_world_model
 from sb3_achgn.world_models.pixels import frames_to_observations
 
@@ -77,3 +80,34 @@ def test_a_model_can_take_its_own_encoder_beside_the_protocols(tmp_path) -> None
     assert saved == {"pixel_achgn": "per_frame", "pixel_dnn-stacked": "stacked"}
     with pytest.raises(SystemExit, match="write name:encoder with one of stacked, per_frame"):
         pixels.main(["--models", "pixel_dnn:stack"])
+
+
+def test_several_seeds_run_one_by_one_and_are_summarized(runs, tmp_path) -> None:
+    pixels.main([*ARGS, "--seeds", "0,1", "--output", str(tmp_path)])
+    single, _ = runs
+    scores = ["pixel_mse", "ci95", "probe_r2_positions", "energy_rho", "best_step"]
+    # seed 0 of the several-seed run is the single run with --seed 0 (the default)
+    pd.testing.assert_frame_equal(
+        pd.read_csv(tmp_path / "seed0" / "results.csv")[scores], pd.read_csv(single / "results.csv")[scores]
+    )
+    seed1 = pd.read_csv(tmp_path / "seed1" / "results.csv")
+    summary = pd.read_csv(tmp_path / "seeds.csv").set_index("model")
+    both = np.array([pd.read_csv(single / "results.csv")["pixel_mse"], seed1["pixel_mse"]])  # (seeds, models)
+    assert summary["pixel_mse"].to_numpy() == pytest.approx(both.mean(0))
+    assert (summary["n_seeds"] == 2).all() and (tmp_path / "seeds.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="--seeds needs distinct seeds"):
+        pixels.main([*ARGS, "--seeds", "1,1"])
+
+
+def test_the_speed_section_times_each_encoder_beside_the_state_model() -> None:
+    result = bench_pixels("pendulum", ["pixel_achgn", "pixel_dnn:per_frame"], [16], 2, 4, 1, 3)
+    rows = {(row["model"], row["encoder"], row["frame_size"]): row for row in result["rows"]}
+    assert set(rows) == {("achgn", None, None), ("pixel_achgn", "stacked", 16), ("pixel_dnn", "per_frame", 16)}
+    reference = rows["achgn", None, None]["ms_per_step"]
+    for row in rows.values():
+        assert row["ms_per_step"] == pytest.approx(statistics.median(row["runs_ms"]))
+        assert row["ratio"] == pytest.approx(row["ms_per_step"] / reference)
+    cells = [[cell.strip() for cell in line.strip("|").split("|")] for line in pixel_markdown(result).splitlines()]
+    assert [cells_row[:3] for cells_row in cells if "per_frame" in cells_row] == [["pixel_dnn", "per_frame", "16 x 16"]]
+    with pytest.raises(ValueError, match="encoder must be one of stacked, per_frame"):
+        bench_pixels("pendulum", ["pixel_dnn:frames"], [16], 2, 4, 1, 1)

@@ -1,6 +1,7 @@
 """Section ``pixels`` of the speed benchmark: wall-clock of one gradient step of the pixel world models.
 
-Each pixel model (at each frame size) against the state-vector AC-HGN on the same system, batch and window length,
+Each pixel model (at each frame size; ``name:encoder`` entries pick the encoder, ``stacked`` by default) against
+the state-vector AC-HGN on the same system, batch and window length,
 alternating rounds in one process, medians over repeats. A step is what :class:`WorldModelTrainer.train_step` does:
 loss over the unrolled window, backward, clipping and an AdamW step. Frames are random here: the cost does not depend
 on what they show, once denormal floats are flushed (``torch.set_flush_denormal``), which the section does as the
@@ -45,11 +46,14 @@ def bench_pixels(
     actions = th.rand(batch, steps, reference.act_dim, generator=generator) * 2 - 1
     states = th.randn(batch, steps + 1, reference.obs_dim, generator=generator)
     candidates[REFERENCE] = (WorldModelTrainer(reference, progress_bar=False), states, actions)
+    encoders: dict[str, str] = {}
     for size in frame_sizes:
-        for name in models:
-            model = make_pixel_world_model(name, system=system, frame_size=size)
+        for entry in models:
+            name, _, encoder = entry.partition(":")
+            encoders[entry] = encoder or "stacked"
+            model = make_pixel_world_model(name, system=system, frame_size=size, encoder=encoders[entry])
             frames = th.rand(batch, steps + 1, model.obs_dim, generator=generator)
-            candidates[f"{name}@{size}"] = (WorldModelTrainer(model, progress_bar=False), frames, actions)
+            candidates[f"{entry}@{size}"] = (WorldModelTrainer(model, progress_bar=False), frames, actions)
     for trainer, observations, acts in candidates.values():
         trainer.train_step(observations, acts)  # warm-up
     times: dict[str, list[float]] = {key: [] for key in candidates}
@@ -59,7 +63,8 @@ def bench_pixels(
     medians = {key: statistics.median(runs) for key, runs in times.items()}
     rows = [
         {
-            "model": key.split("@")[0],
+            "model": key.split("@")[0].partition(":")[0],
+            "encoder": encoders.get(key.split("@")[0]),
             "frame_size": int(key.split("@")[1]) if "@" in key else None,
             "ms_per_step": 1e3 * seconds,
             "ratio": seconds / medians[REFERENCE],
@@ -77,6 +82,7 @@ def pixel_markdown(result: dict[str, Any]) -> str:
         [
             {
                 "model": row["model"],
+                "encoder": row.get("encoder") or "",
                 "frames": f"{row['frame_size']} x {row['frame_size']}" if row["frame_size"] else "state vector",
                 "ms per gradient step": f"{row['ms_per_step']:.1f}",
                 f"ratio to {REFERENCE}": f"{row['ratio']:.1f}x",
@@ -91,7 +97,7 @@ def pixel_markdown(result: dict[str, Any]) -> str:
             f"{settings['system']}, batch {settings['batch']}, windows of {settings['steps']} steps (3 seed frames), "
             f"{settings['iterations']} steps per round, medians of {settings['repeats']} alternating rounds.",
             "",
-            markdown_table(frame, align=("left", "left", "right", "right")),
+            markdown_table(frame, align=("left", "left", "left", "right", "right")),
             "",
         ]
     )

@@ -15,7 +15,9 @@ What it measures (docs/world_models.md, "From pixels"), for every system and pix
 
 Every model of a system trains on the same frames, for the same gradient steps, from the same seed, early-stopped
 on validation trajectories; wall-clock per gradient step is recorded. Outputs in ``--output``: ``results.csv``,
-``per_step.csv``, ``pixels.md`` / ``pixels.json``, ``frames_<system>.png``, ``pixel_mse_per_step.png``.
+``per_step.csv``, ``pixels.md`` / ``pixels.json``, ``frames_<system>.png``, ``pixel_mse_per_step.png``. With
+``--seeds 0,1,2`` each seed's run goes into ``<output>/seed<N>`` and their summary over seeds
+(:mod:`sb3_achgn.benchmarks.pixel_seeds`) into ``<output>``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +36,7 @@ from scipy import stats
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
+from sb3_achgn.benchmarks.pixel_seeds import STATIC, combine
 from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, sample_initial_states, system_energy
 from sb3_achgn.data.render import VIEW_MARGIN
 from sb3_achgn.envs import get_physics_spec
@@ -51,8 +54,6 @@ PREDICTED_STEPS = 32
 """Frames predicted open loop after the seed (the paper's test windows are 32 steps)."""
 CART_DRIFT = 0.5
 """Metres of view beyond the cart's initial range (``cart_range``), for its drift under the random pushes."""
-STATIC = "last_frame"
-"""The row that predicts the last seed frame throughout."""
 
 
 @dataclass
@@ -307,6 +308,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/pixels-<time>)")
     parser.add_argument("--jobs", type=int, default=1, help="systems trained in parallel processes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated seeds (instead of --seed): one run per seed in <output>/seed<N>, then their summary "
+        "(python -m sb3_achgn.benchmarks.pixel_seeds) in <output>",
+    )
     for name, value in asdict(PixelProtocol()).items():
         choices = ENCODERS if name == "encoder" else None
         parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value, choices=choices)
@@ -326,11 +333,36 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise SystemExit(f"{PROG}: unknown encoders in {wrong}; write name:encoder with one of {', '.join(ENCODERS)}")
     systems = parse_systems(args.systems)
     output = args.output or default_output("pixels")
-    output.mkdir(parents=True, exist_ok=True)
     progress = show_progress() and not args.no_progress
-    if args.jobs > 1:
+    command = command_line("sb3_achgn.benchmarks.pixels", argv)
+    if args.seeds is None:
+        return run(systems, models, protocol, output, args.jobs, progress, command)
+    try:
+        seeds = [int(seed) for seed in args.seeds.split(",") if seed.strip()]
+    except ValueError:
+        raise SystemExit(f"{PROG}: --seeds takes comma-separated integers, got {args.seeds!r}") from None
+    if not seeds or len(set(seeds)) < len(seeds):
+        raise SystemExit(f"{PROG}: --seeds needs distinct seeds, got {args.seeds!r}")
+    folders = [output / f"seed{seed}" for seed in seeds]
+    for seed, folder in zip(seeds, folders, strict=True):
+        run(systems, models, replace(protocol, seed=seed), folder, args.jobs, progress, command)
+    return combine(folders, output, command=command)
+
+
+def run(
+    systems: list[str],
+    models: list[str],
+    protocol: PixelProtocol,
+    output: Path,
+    jobs: int,
+    progress: bool,
+    command: str,
+) -> dict[str, Any]:
+    """One run of the benchmark (every system and model, one seed) with its outputs written into ``output``."""
+    output.mkdir(parents=True, exist_ok=True)
+    if jobs > 1:
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(args.jobs, mp_context=context) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=context) as pool:
             futures = [pool.submit(run_system, s, models, protocol, output, False) for s in systems]
             results = [future.result() for future in tqdm(futures, desc="systems", disable=not progress)]
     else:
@@ -350,7 +382,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         frames_figure(system, result, protocol, output / f"frames_{system}.png")
     per_step_figure(per_step, output / "pixel_mse_per_step.png")
     machine = machine_info()
-    command = command_line("sb3_achgn.benchmarks.pixels", argv)
     report = {"command": command, "protocol": asdict(protocol), "machine": machine, "rows": table.to_dict("records")}
     publish(output, "pixels", report, markdown(table, protocol, command, machine))
     return report

@@ -236,7 +236,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="dreamer section: further ACHGNDreamer keywords, e.g. --dreamer-kwargs imagination_horizon=8",
     )  # fmt: skip
     parser.add_argument("--pixel-system", default="pendulum", help="pixels section: the system")
-    parser.add_argument("--pixel-models", default="pixel_achgn,pixel_dnn", help="pixels section: pixel world models")
+    parser.add_argument(
+        "--pixel-models",
+        default="pixel_achgn,pixel_dnn,pixel_achgn:per_frame,pixel_dnn:per_frame",
+        help="pixels section: pixel world models, name or name:encoder (stacked by default)",
+    )
     parser.add_argument("--pixel-sizes", default="32,64", help="pixels section: frame sizes, comma-separated")
     parser.add_argument("--pixel-batch", type=int, default=16, help="pixels section: windows per batch")
     parser.add_argument("--pixel-unroll", type=int, default=12, help="pixels section: steps per window")

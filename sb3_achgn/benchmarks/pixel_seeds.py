@@ -1,0 +1,241 @@
+"""``python -m sb3_achgn.benchmarks.pixel_seeds``: runs of the pixel benchmark with several seeds, side by side.
+
+One seed of the pixel benchmark (:mod:`sb3_achgn.benchmarks.pixels`) trains every model once, on one draw of the
+data: its confidence intervals are over test windows and say nothing of how much the error moves when the data and
+the initial weights are drawn again. This reads the output folders of runs that differ in ``--seed`` only (made
+one by one, on several machines, or by ``pixels --seeds``) and reports, per system and model:
+
+- the pixel MSE of each seed, their mean and its 95% Student-t interval over seeds;
+- beside a reference model (``--reference``, AC-HGN by default), the per-seed ratio of the reference's MSE to each
+  other model's, on the seeds both ran: its mean with a t-interval, and in how many seeds the reference was lower.
+
+Each seed draws its own training and test trajectories, so the comparison within a seed is paired (same frames)
+and the one across seeds is not. Outputs in ``--output``: ``seeds.csv``, ``paired.csv``, ``seeds.md`` /
+``seeds.json`` and ``seeds.png`` (every seed's MSE per model and system, and their mean).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
+from sb3_achgn.benchmarks.rl_metrics import mean_ci
+from sb3_achgn.utils.figures import subplots
+from sb3_achgn.utils.paths import default_output
+from sb3_achgn.utils.tables import markdown_table
+
+PROG = "python -m sb3_achgn.benchmarks.pixel_seeds"
+REPORT = "pixels.json"
+"""The file of a pixel benchmark run that this reads (its protocol and rows)."""
+STATIC = "last_frame"
+"""The pixel benchmark's row that predicts the last seed frame throughout (no model to compare)."""
+PROBES = ("probe_r2_positions", "probe_r2_velocities", "probe_r2_position_rates", "energy_rho")
+
+
+def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame]:
+    """The common protocol (without its seed) and every row, with a ``seed`` column, of the runs in ``folders``.
+
+    :raises ValueError: a folder holds no pixel benchmark run, the runs' protocols differ in more than the seed, or
+        two runs have the same seed for the same system.
+    """
+    if not folders:
+        raise ValueError("no runs to combine: pass the output folders of pixel benchmark runs")
+    protocols, tables = [], []
+    for folder in folders:
+        path = Path(folder) / REPORT
+        if not path.is_file():
+            raise ValueError(f"{folder} holds no pixel benchmark run (no {REPORT}); pass its --output folder")
+        report = json.loads(path.read_text())
+        protocol = dict(report["protocol"])
+        table = pd.DataFrame(report["rows"])
+        table.insert(1, "seed", int(protocol.pop("seed")))
+        protocols.append(protocol)
+        tables.append(table)
+    for folder, protocol in zip(folders[1:], protocols[1:], strict=True):
+        keys = protocols[0].keys() | protocol.keys()
+        differ = sorted(key for key in keys if protocols[0].get(key) != protocol.get(key))
+        if differ:
+            raise ValueError(
+                f"{folders[0]} and {folder} ran different protocols ({', '.join(differ)} differ); "
+                "combine runs that differ in --seed only"
+            )
+    table = pd.concat(tables, ignore_index=True)
+    repeated = table[table["model"] == STATIC].duplicated(["system", "seed"])
+    if repeated.any():
+        twice = table[table["model"] == STATIC][repeated].iloc[0]
+        raise ValueError(f"two runs of {twice['system']} with seed {twice['seed']}: pass each run once")
+    return protocols[0], table
+
+
+def seed_summary(table: pd.DataFrame) -> pd.DataFrame:
+    """One row per system and model (in the order of ``table``): the seeds, each seed's MSE, their mean and
+    t-interval (NaN from one seed), and the probes' means over seeds."""
+    rows = []
+    for (system, model), group in table.groupby(["system", "model"], sort=False):
+        group = group.sort_values("seed")
+        values = group["pixel_mse"].to_numpy()
+        mse, ci = mean_ci(values) if len(values) > 1 else (float(values[0]), np.nan)
+        row = dict(
+            system=system,
+            model=model,
+            n_seeds=len(group),
+            seeds=" ".join(str(seed) for seed in group["seed"]),
+            per_seed=" / ".join(f"{value:.5f}" for value in group["pixel_mse"]),
+            pixel_mse=mse,
+            ci95=ci,
+        )
+        for column in PROBES:
+            row[column] = float(group[column].mean()) if column in group and group[column].notna().any() else np.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def paired(table: pd.DataFrame, reference: str) -> pd.DataFrame:
+    """Per system and model other than ``reference`` (and the static row): on the seeds both ran, the ratio of the
+    reference's MSE to the model's per seed, its mean and t-interval (NaN from one seed), and the seeds where the
+    reference is lower."""
+    if reference not in set(table["model"]):
+        models = ", ".join(table["model"].unique())
+        raise ValueError(f"reference model {reference!r} is in none of the runs; they have {models}")
+    rows = []
+    for system, runs in table.groupby("system", sort=False):
+        mse = runs.pivot_table(index="seed", columns="model", values="pixel_mse", sort=False)
+        if reference not in mse:
+            continue
+        for model in mse.columns:
+            if model in (reference, STATIC):
+                continue
+            both = mse[[reference, model]].dropna()
+            if both.empty:
+                continue
+            ratios = (both[reference] / both[model]).to_numpy()
+            mean, ci = mean_ci(ratios) if len(ratios) > 1 else (float(ratios[0]), np.nan)
+            rows.append(
+                dict(
+                    system=system,
+                    model=model,
+                    seeds=" ".join(str(seed) for seed in both.index),
+                    per_seed_ratio=" / ".join(f"{ratio:.3f}" for ratio in ratios),
+                    ratio=mean,
+                    ratio_ci95=ci,
+                    reference_lower=f"{int((ratios < 1.0).sum())} of {len(ratios)}",
+                )
+            )
+    return pd.DataFrame(rows)
+
+
+def seeds_figure(table: pd.DataFrame, path: Path) -> None:
+    """Each seed's 32-step pixel MSE per model (dots) and their mean (a bar across), one panel per system; the held
+    frame's mean error is in the panel's title, since on the models' scale it would flatten their differences."""
+    systems = list(table["system"].unique())
+    models = table.loc[table["model"] != STATIC, "model"].unique()
+    figure, axes = subplots(1, len(systems), figsize=(1.5 + 1.1 * len(models) * len(systems), 3.4), squeeze=False)
+    for axis, system in zip(axes[0], systems, strict=True):
+        runs = table[table["system"] == system]
+        shown = [model for model in runs["model"].unique() if model != STATIC]
+        for position, model in enumerate(shown):
+            values = runs.loc[runs["model"] == model, "pixel_mse"].to_numpy()
+            axis.hlines(values.mean(), position - 0.3, position + 0.3, color="0.3")
+            axis.scatter(np.full(len(values), position), values, color=f"C{position}", zorder=3, s=16)
+        axis.set_xticks(range(len(shown)), shown, rotation=30, ha="right", fontsize=8)
+        static = runs.loc[runs["model"] == STATIC, "pixel_mse"]
+        held = f" (last frame held: {static.mean():.4f})" if len(static) else ""
+        axis.set_title(f"{system}{held}", fontsize=9), axis.set_ylabel("pixel MSE, 32 steps")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+
+
+def _with_interval(values: pd.Series, intervals: pd.Series, digits: int) -> pd.Series:
+    """``mean ± half-width`` per row; the mean alone where one seed gives no interval."""
+    return pd.Series(
+        [
+            f"{value:.{digits}f}" + ("" if pd.isna(interval) else f" ± {interval:.{digits}f}")
+            for value, interval in zip(values, intervals, strict=True)
+        ],
+        index=values.index,
+    )
+
+
+def markdown(
+    summary: pd.DataFrame, pairs: pd.DataFrame, reference: str, protocol: dict[str, Any], command: str, machine: dict
+) -> str:
+    shown = summary.copy()
+    shown["pixel MSE, mean over seeds"] = _with_interval(shown.pop("pixel_mse"), shown.pop("ci95"), 5)
+    for column in PROBES:
+        shown[column] = shown[column].map(lambda value: "" if pd.isna(value) else f"{value:.3f}")
+    columns = ["system", "model", "seeds", "per_seed", "pixel MSE, mean over seeds", *PROBES]
+    text = (
+        "# Pixel world models over seeds\n\n"
+        f"`{command}`\n\n"
+        f"Protocol of every run: {protocol['frame_size']} x {protocol['frame_size']} frames, "
+        f"{protocol['n_encoder_frames']} seed frames, {protocol['gradient_steps']} gradient steps, windows of "
+        f"{protocol['window_steps']} steps, {protocol['encoder']} encoder. Each seed draws its own data and weights. "
+        "Interval: 95% Student-t over seeds.\n\n" + markdown_table(shown[columns]) + "\n\n"
+    )
+    if not pairs.empty:
+        pairs = pairs.copy()
+        pairs[f"{reference} / model"] = _with_interval(pairs.pop("ratio"), pairs.pop("ratio_ci95"), 3)
+        columns = ["system", "model", "seeds", "per_seed_ratio", f"{reference} / model", "reference_lower"]
+        text += (
+            f"Paired by seed: the ratio of {reference}'s pixel MSE to each model's (below 1: {reference} is lower). "
+            "Interval: 95% Student-t over seeds.\n\n" + markdown_table(pairs[columns]) + "\n\n"
+        )
+    return text + machine_line(machine) + "\n"
+
+
+def combine(folders: list[Path], output: Path, reference: str | None = None, command: str = PROG) -> dict[str, Any]:
+    """Read the runs in ``folders`` (:func:`read_runs`), write the summary into ``output`` and return the report.
+
+    :param reference: the model the others are compared with per seed (None: the first model of the runs).
+    """
+    protocol, table = read_runs(folders)
+    models = [model for model in table["model"].unique() if model != STATIC]
+    reference = reference or (models[0] if models else STATIC)
+    summary, pairs = seed_summary(table), paired(table, reference)
+    output.mkdir(parents=True, exist_ok=True)
+    summary.to_csv(output / "seeds.csv", index=False)
+    pairs.to_csv(output / "paired.csv", index=False)
+    seeds_figure(table, output / "seeds.png")
+    machine = machine_info()
+    report = {
+        "command": command,
+        "runs": [str(folder) for folder in folders],
+        "protocol": protocol,
+        "reference": reference,
+        "summary": summary.to_dict("records"),
+        "paired": pairs.to_dict("records"),
+        "machine": machine,
+    }
+    publish(output, "seeds", report, markdown(summary, pairs, reference, protocol, command, machine))
+    return report
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="output folders of pixel benchmark runs (one per seed)")
+    parser.add_argument("--reference", default=None, help="model compared with the others (default: the first)")
+    parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/pixel-seeds-<time>)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = _parser().parse_args(argv)
+    try:
+        return combine(
+            args.runs,
+            args.output or default_output("pixel-seeds"),
+            args.reference,
+            command_line("sb3_achgn.benchmarks.pixel_seeds", argv),
+        )
+    except ValueError as error:
+        raise SystemExit(f"{PROG}: {error}") from None
+
+
+if __name__ == "__main__":
+    main()

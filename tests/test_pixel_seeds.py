@@ -1,0 +1,86 @@
+"""The pixel benchmark's summary over seeds: means, t-intervals and paired ratios against a computation here, and
+clear errors for runs that cannot be combined."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from sb3_achgn.benchmarks import pixel_seeds
+from sb3_achgn.benchmarks.common import machine_info
+
+PROTOCOL = {"frame_size": 32, "n_encoder_frames": 3, "gradient_steps": 100, "window_steps": 12, "encoder": "stacked"}
+MSE = {  # seed -> model -> pixel MSE of a run of the pendulum
+    0: {"last_frame": 0.010, "pixel_achgn": 0.0040, "pixel_dnn": 0.0050},
+    1: {"last_frame": 0.011, "pixel_achgn": 0.0045, "pixel_dnn": 0.0044},
+    2: {"last_frame": 0.012, "pixel_achgn": 0.0030, "pixel_dnn": 0.0040},
+}
+
+
+def write_run(folder, seed: int, mse: dict[str, float], **protocol) -> None:
+    rows = [
+        dict(system="pendulum", model=model, pixel_mse=value, ci95=0.0, energy_rho=0.5 if "achgn" in model else None)
+        for model, value in mse.items()
+    ]
+    folder.mkdir(parents=True)
+    report = {"protocol": {**PROTOCOL, **protocol, "seed": seed}, "rows": rows}
+    (folder / pixel_seeds.REPORT).write_text(json.dumps(report))
+
+
+@pytest.fixture
+def folders(tmp_path):
+    paths = [tmp_path / f"seed{seed}" for seed in MSE]
+    for path, (seed, mse) in zip(paths, MSE.items(), strict=True):
+        write_run(path, seed, mse)
+    return paths
+
+
+def test_means_intervals_and_paired_ratios_match_a_computation_here(folders, tmp_path) -> None:
+    report = pixel_seeds.main([*map(str, folders), "--output", str(tmp_path / "out")])
+    summary = pd.DataFrame(report["summary"]).set_index("model")
+    achgn = np.array([MSE[seed]["pixel_achgn"] for seed in MSE])
+    half_width = stats.t.ppf(0.975, 2) * achgn.std(ddof=1) / np.sqrt(3)
+    assert summary.loc["pixel_achgn", "pixel_mse"] == pytest.approx(achgn.mean())
+    assert summary.loc["pixel_achgn", "ci95"] == pytest.approx(half_width)
+    assert summary.loc["pixel_achgn", "per_seed"] == "0.00400 / 0.00450 / 0.00300"
+    assert summary.loc["pixel_achgn", "energy_rho"] == pytest.approx(0.5)
+    assert np.isnan(summary.loc["pixel_dnn", "energy_rho"])
+    # the first model is the reference by default; the static row is not compared
+    assert report["reference"] == "pixel_achgn"
+    (pair,) = report["paired"]
+    ratios = achgn / np.array([MSE[seed]["pixel_dnn"] for seed in MSE])
+    assert pair["model"] == "pixel_dnn" and pair["ratio"] == pytest.approx(ratios.mean())
+    assert pair["reference_lower"] == "2 of 3"
+    for name in ("seeds.csv", "paired.csv", "seeds.md", "seeds.json", "seeds.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+
+
+def test_pairs_use_the_seeds_both_models_ran(folders, tmp_path) -> None:
+    write_run(tmp_path / "seed3", 3, {"last_frame": 0.01, "pixel_achgn": 0.001})  # no DNN in this run
+    _, table = pixel_seeds.read_runs([*folders, tmp_path / "seed3"])
+    summary = pixel_seeds.seed_summary(table).set_index("model")
+    assert summary.loc["pixel_achgn", "n_seeds"] == 4 and summary.loc["pixel_dnn", "n_seeds"] == 3
+    (pair,) = pixel_seeds.paired(table, "pixel_dnn").to_dict("records")
+    assert pair["seeds"] == "0 1 2" and pair["reference_lower"] == "1 of 3"
+    # one seed gives no interval, and the report shows the value alone
+    _, single = pixel_seeds.read_runs(folders[:1])
+    summary, pairs = pixel_seeds.seed_summary(single), pixel_seeds.paired(single, "pixel_achgn")
+    assert summary["ci95"].isna().all() and pairs["ratio_ci95"].isna().all()
+    text = pixel_seeds.markdown(summary, pairs, "pixel_achgn", PROTOCOL, "command", machine_info())
+    assert "| 0.00400 " in text and "±" not in text
+
+
+def test_runs_that_cannot_be_combined_are_refused(folders, tmp_path) -> None:
+    write_run(tmp_path / "other", 5, MSE[0], gradient_steps=200)
+    with pytest.raises(SystemExit, match="ran different protocols \\(gradient_steps differ\\)"):
+        pixel_seeds.main([str(folders[0]), str(tmp_path / "other")])
+    with pytest.raises(SystemExit, match="two runs of pendulum with seed 0"):
+        pixel_seeds.main([str(folders[0]), str(folders[0])])
+    with pytest.raises(SystemExit, match="holds no pixel benchmark run"):
+        pixel_seeds.main([str(tmp_path)])
+    with pytest.raises(SystemExit, match="reference model 'pixel_lnn' is in none of the runs"):
+        pixel_seeds.main([*map(str, folders), "--reference", "pixel_lnn", "--output", str(tmp_path / "out")])
