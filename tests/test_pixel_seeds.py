@@ -21,21 +21,33 @@ MSE = {  # seed -> model -> pixel MSE of a run of the pendulum
 }
 
 
-def write_run(folder, seed: int, mse: dict[str, float], **protocol) -> None:
+def per_step_errors(mse: float, model: str) -> np.ndarray:
+    """32 per-step errors with the mean ``mse``: the AC-HGN's grow faster than the others' (mean 1 either way)."""
+    growth = np.linspace(0.5, 1.5, 32) if "achgn" in model else np.linspace(0.8, 1.2, 32)
+    return mse * growth
+
+
+def write_run(folder, seed: int, mse: dict[str, float], rho: float = 0.5, **protocol) -> None:
     rows = [
-        dict(system="pendulum", model=model, pixel_mse=value, ci95=0.0, energy_rho=0.5 if "achgn" in model else None)
+        dict(system="pendulum", model=model, pixel_mse=value, ci95=0.0, energy_rho=rho if "achgn" in model else None)
         for model, value in mse.items()
     ]
     folder.mkdir(parents=True)
     report = {"protocol": {**PROTOCOL, **protocol, "seed": seed}, "rows": rows}
     (folder / pixel_seeds.REPORT).write_text(json.dumps(report))
+    steps = [
+        dict(system="pendulum", model=model, step=step + 1, pixel_mse=error)
+        for model, value in mse.items()
+        for step, error in enumerate(per_step_errors(value, model))
+    ]
+    pd.DataFrame(steps).to_csv(folder / pixel_seeds.PER_STEP, index=False)
 
 
 @pytest.fixture
 def folders(tmp_path):
     paths = [tmp_path / f"seed{seed}" for seed in MSE]
     for path, (seed, mse) in zip(paths, MSE.items(), strict=True):
-        write_run(path, seed, mse)
+        write_run(path, seed, mse, rho=-0.5 if seed == 1 else 0.5)
     return paths
 
 
@@ -47,27 +59,36 @@ def test_means_intervals_and_paired_ratios_match_a_computation_here(folders, tmp
     assert summary.loc["pixel_achgn", "pixel_mse"] == pytest.approx(achgn.mean())
     assert summary.loc["pixel_achgn", "ci95"] == pytest.approx(half_width)
     assert summary.loc["pixel_achgn", "per_seed"] == "0.00400 / 0.00450 / 0.00300"
-    assert summary.loc["pixel_achgn", "energy_rho"] == pytest.approx(0.5)
-    assert np.isnan(summary.loc["pixel_dnn", "energy_rho"])
+    assert summary.loc["pixel_achgn", "abs_energy_rho"] == pytest.approx(0.5)  # |rho|: one seed's H has sign -1
+    assert np.isnan(summary.loc["pixel_dnn", "abs_energy_rho"])
     # the first model is the reference by default; the static row is not compared
     assert report["reference"] == "pixel_achgn"
     (pair,) = report["paired"]
     ratios = achgn / np.array([MSE[seed]["pixel_dnn"] for seed in MSE])
     assert pair["model"] == "pixel_dnn" and pair["ratio"] == pytest.approx(ratios.mean())
     assert pair["reference_lower"] == "2 of 3"
+    # a window of 12 steps after 3 seed frames unrolls 10: the ratios over steps 1-10 and 11-32, per seed, averaged
+    assert pixel_seeds.trained_horizon(PROTOCOL) == 10
+    achgn_steps = np.array([per_step_errors(MSE[seed]["pixel_achgn"], "achgn") for seed in MSE])
+    dnn_steps = np.array([per_step_errors(MSE[seed]["pixel_dnn"], "dnn") for seed in MSE])
+    within = achgn_steps[:, :10].mean(1) / dnn_steps[:, :10].mean(1)
+    beyond = achgn_steps[:, 10:].mean(1) / dnn_steps[:, 10:].mean(1)
+    assert pair["ratio_within"] == pytest.approx(within.mean()) and pair["ratio_beyond"] == pytest.approx(beyond.mean())
+    assert pair["within_lower"] == f"{int((within < 1).sum())} of 3"
+    assert "| steps 1-10 " in (tmp_path / "out" / "seeds.md").read_text()
     for name in ("seeds.csv", "paired.csv", "seeds.md", "seeds.json", "seeds.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
 
 
 def test_pairs_use_the_seeds_both_models_ran(folders, tmp_path) -> None:
     write_run(tmp_path / "seed3", 3, {"last_frame": 0.01, "pixel_achgn": 0.001})  # no DNN in this run
-    _, table = pixel_seeds.read_runs([*folders, tmp_path / "seed3"])
+    _, table, _ = pixel_seeds.read_runs([*folders, tmp_path / "seed3"])
     summary = pixel_seeds.seed_summary(table).set_index("model")
     assert summary.loc["pixel_achgn", "n_seeds"] == 4 and summary.loc["pixel_dnn", "n_seeds"] == 3
     (pair,) = pixel_seeds.paired(table, "pixel_dnn").to_dict("records")
     assert pair["seeds"] == "0 1 2" and pair["reference_lower"] == "1 of 3"
     # one seed gives no interval, and the report shows the value alone
-    _, single = pixel_seeds.read_runs(folders[:1])
+    _, single, _ = pixel_seeds.read_runs(folders[:1])
     summary, pairs = pixel_seeds.seed_summary(single), pixel_seeds.paired(single, "pixel_achgn")
     assert summary["ci95"].isna().all() and pairs["ratio_ci95"].isna().all()
     text = pixel_seeds.markdown(summary, pairs, "pixel_achgn", PROTOCOL, "command", machine_info())

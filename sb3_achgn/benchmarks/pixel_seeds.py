@@ -6,8 +6,10 @@ the initial weights are drawn again. This reads the output folders of runs that 
 one by one, on several machines, or by ``pixels --seeds``) and reports, per system and model:
 
 - the pixel MSE of each seed, their mean and its 95% Student-t interval over seeds;
-- beside a reference model (``--reference``, AC-HGN by default), the per-seed ratio of the reference's MSE to each
-  other model's, on the seeds both ran: its mean with a t-interval, and in how many seeds the reference was lower.
+- beside a reference model (``--reference``, the first model by default), the per-seed ratio of the reference's MSE
+  to each other model's, on the seeds both ran: its mean with a t-interval, and in how many seeds the reference was
+  lower; and the same ratio over the predicted steps a training window unrolls (``window_steps - k + 1``) and over
+  the steps beyond them, from each run's ``per_step.csv``.
 
 Each seed draws its own training and test trajectories, so the comparison within a seed is paired (same frames)
 and the one across seeds is not. Outputs in ``--output``: ``seeds.csv``, ``paired.csv``, ``seeds.md`` /
@@ -33,20 +35,26 @@ from sb3_achgn.utils.tables import markdown_table
 PROG = "python -m sb3_achgn.benchmarks.pixel_seeds"
 REPORT = "pixels.json"
 """The file of a pixel benchmark run that this reads (its protocol and rows)."""
+PER_STEP = "per_step.csv"
+"""A run's pixel MSE per predicted step (columns :data:`PER_STEP_COLUMNS`)."""
+PER_STEP_COLUMNS = ("system", "model", "step", "pixel_mse")
 STATIC = "last_frame"
 """The pixel benchmark's row that predicts the last seed frame throughout (no model to compare)."""
-PROBES = ("probe_r2_positions", "probe_r2_velocities", "probe_r2_position_rates", "energy_rho")
+PROBES = ("probe_r2_positions", "probe_r2_velocities", "probe_r2_position_rates", "abs_energy_rho")
+"""The probes' columns of the summary, means over seeds; ``abs_energy_rho`` is the mean of |rho| (H is defined up to
+its sign, which differs from seed to seed, so a mean of the signed rho would cancel)."""
 
 
-def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame]:
-    """The common protocol (without its seed) and every row, with a ``seed`` column, of the runs in ``folders``.
+def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame, pd.DataFrame]:
+    """The common protocol (without its seed), every row and every per-step error (``per_step.csv``, where a folder
+    has one), each with a ``seed`` column, of the runs in ``folders``.
 
     :raises ValueError: a folder holds no pixel benchmark run, the runs' protocols differ in more than the seed, or
         two runs have the same seed for the same system.
     """
     if not folders:
         raise ValueError("no runs to combine: pass the output folders of pixel benchmark runs")
-    protocols, tables = [], []
+    protocols, tables, steps = [], [], []
     for folder in folders:
         path = Path(folder) / REPORT
         if not path.is_file():
@@ -57,6 +65,8 @@ def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame]:
         table.insert(1, "seed", int(protocol.pop("seed")))
         protocols.append(protocol)
         tables.append(table)
+        if (Path(folder) / PER_STEP).is_file():
+            steps.append(pd.read_csv(Path(folder) / PER_STEP).assign(seed=table["seed"].iloc[0]))
     for folder, protocol in zip(folders[1:], protocols[1:], strict=True):
         keys = protocols[0].keys() | protocol.keys()
         differ = sorted(key for key in keys if protocols[0].get(key) != protocol.get(key))
@@ -70,12 +80,18 @@ def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame]:
     if repeated.any():
         twice = table[table["model"] == STATIC][repeated].iloc[0]
         raise ValueError(f"two runs of {twice['system']} with seed {twice['seed']}: pass each run once")
-    return protocols[0], table
+    per_step = pd.concat(steps, ignore_index=True) if steps else pd.DataFrame(columns=[*PER_STEP_COLUMNS, "seed"])
+    return protocols[0], table, per_step
+
+
+def trained_horizon(protocol: dict[str, Any]) -> int:
+    """The predicted steps a training window unrolls past its seed frames: ``window_steps - (k - 1)``."""
+    return int(protocol["window_steps"]) - int(protocol["n_encoder_frames"]) + 1
 
 
 def seed_summary(table: pd.DataFrame) -> pd.DataFrame:
     """One row per system and model (in the order of ``table``): the seeds, each seed's MSE, their mean and
-    t-interval (NaN from one seed), and the probes' means over seeds."""
+    t-interval (NaN from one seed), and the probes' means over seeds (:data:`PROBES`)."""
     rows = []
     for (system, model), group in table.groupby(["system", "model"], sort=False):
         group = group.sort_values("seed")
@@ -90,16 +106,22 @@ def seed_summary(table: pd.DataFrame) -> pd.DataFrame:
             pixel_mse=mse,
             ci95=ci,
         )
+        group = group.assign(abs_energy_rho=group["energy_rho"].abs()) if "energy_rho" in group else group
         for column in PROBES:
             row[column] = float(group[column].mean()) if column in group and group[column].notna().any() else np.nan
         rows.append(row)
     return pd.DataFrame(rows)
 
 
-def paired(table: pd.DataFrame, reference: str) -> pd.DataFrame:
+def paired(
+    table: pd.DataFrame, reference: str, per_step: pd.DataFrame | None = None, horizon: int | None = None
+) -> pd.DataFrame:
     """Per system and model other than ``reference`` (and the static row): on the seeds both ran, the ratio of the
     reference's MSE to the model's per seed, its mean and t-interval (NaN from one seed), and the seeds where the
-    reference is lower."""
+    reference is lower. Given the per-step errors and the ``horizon`` the models were trained to predict, also the
+    mean over seeds of that ratio within the first ``horizon`` predicted steps and beyond them (``ratio_within``,
+    ``ratio_beyond``; NaN where a seed's per-step errors are missing), and the seeds where the reference is lower
+    within the horizon (``within_lower``)."""
     if reference not in set(table["model"]):
         models = ", ".join(table["model"].unique())
         raise ValueError(f"reference model {reference!r} is in none of the runs; they have {models}")
@@ -125,9 +147,33 @@ def paired(table: pd.DataFrame, reference: str) -> pd.DataFrame:
                     ratio=mean,
                     ratio_ci95=ci,
                     reference_lower=f"{int((ratios < 1.0).sum())} of {len(ratios)}",
+                    **_horizon_ratios(per_step, system, reference, model, list(both.index), horizon),
                 )
             )
     return pd.DataFrame(rows)
+
+
+def _horizon_ratios(
+    per_step: pd.DataFrame | None, system: str, reference: str, model: str, seeds: list[int], horizon: int | None
+) -> dict[str, Any]:
+    """Mean over ``seeds`` of the reference's mean per-step MSE over steps 1..horizon (and horizon + 1 on) divided
+    by the model's, and in how many seeds the first is below 1; NaN where the per-step errors of a seed are missing."""
+    if per_step is None or horizon is None:
+        return {}
+    within, beyond = [], []
+    for seed in seeds:
+        runs = per_step[(per_step["system"] == system) & (per_step["seed"] == seed)]
+        means = {}
+        for name in (reference, model):
+            errors = runs[runs["model"] == name]
+            if errors.empty:
+                return {"ratio_within": np.nan, "ratio_beyond": np.nan, "within_lower": ""}
+            early = errors["step"] <= horizon
+            means[name] = errors.loc[early, "pixel_mse"].mean(), errors.loc[~early, "pixel_mse"].mean()
+        within.append(means[reference][0] / means[model][0])
+        beyond.append(means[reference][1] / means[model][1])
+    lower = f"{sum(ratio < 1.0 for ratio in within)} of {len(within)}"
+    return {"ratio_within": float(np.mean(within)), "ratio_beyond": float(np.mean(beyond)), "within_lower": lower}
 
 
 def seeds_figure(table: pd.DataFrame, path: Path) -> None:
@@ -182,9 +228,22 @@ def markdown(
         pairs = pairs.copy()
         pairs[f"{reference} / model"] = _with_interval(pairs.pop("ratio"), pairs.pop("ratio_ci95"), 3)
         columns = ["system", "model", "seeds", "per_seed_ratio", f"{reference} / model", "reference_lower"]
+        horizon = trained_horizon(protocol)
+        split = ""
+        if "ratio_within" in pairs:
+            within, beyond = f"steps 1-{horizon}", f"steps {horizon + 1}-32"
+            for column, name in (("ratio_within", within), ("ratio_beyond", beyond)):
+                pairs[name] = pairs.pop(column).map(lambda value: "" if pd.isna(value) else f"{value:.3f}")
+            pairs[f"lower in {within}"] = pairs.pop("within_lower")
+            columns += [within, beyond, f"lower in {within}"]
+            split = (
+                f" The last three columns: the mean over seeds of the same ratio over the first {horizon} predicted "
+                "steps (those a training window unrolls) and over the steps beyond them, and the seeds where "
+                f"{reference} is lower over the first {horizon}."
+            )
         text += (
             f"Paired by seed: the ratio of {reference}'s pixel MSE to each model's (below 1: {reference} is lower). "
-            "Interval: 95% Student-t over seeds.\n\n" + markdown_table(pairs[columns]) + "\n\n"
+            f"Interval: 95% Student-t over seeds.{split}\n\n" + markdown_table(pairs[columns]) + "\n\n"
         )
     return text + machine_line(machine) + "\n"
 
@@ -194,10 +253,11 @@ def combine(folders: list[Path], output: Path, reference: str | None = None, com
 
     :param reference: the model the others are compared with per seed (None: the first model of the runs).
     """
-    protocol, table = read_runs(folders)
+    protocol, table, per_step = read_runs(folders)
+    horizon = trained_horizon(protocol)
     models = [model for model in table["model"].unique() if model != STATIC]
     reference = reference or (models[0] if models else STATIC)
-    summary, pairs = seed_summary(table), paired(table, reference)
+    summary, pairs = seed_summary(table), paired(table, reference, per_step, horizon)
     output.mkdir(parents=True, exist_ok=True)
     summary.to_csv(output / "seeds.csv", index=False)
     pairs.to_csv(output / "paired.csv", index=False)
