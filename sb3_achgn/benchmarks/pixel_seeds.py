@@ -231,7 +231,7 @@ def markdown(
         horizon = trained_horizon(protocol)
         split = ""
         if "ratio_within" in pairs:
-            within, beyond = f"steps 1-{horizon}", f"steps {horizon + 1}-32"
+            within, beyond = f"steps 1-{horizon}", f"steps after {horizon}"
             for column, name in (("ratio_within", within), ("ratio_beyond", beyond)):
                 pairs[name] = pairs.pop(column).map(lambda value: "" if pd.isna(value) else f"{value:.3f}")
             pairs[f"lower in {within}"] = pairs.pop("within_lower")
