@@ -78,7 +78,9 @@ def test_workers_die_with_the_benchmark(signum, returncode, tmp_path):
         assert any(b"resource_tracker" in _cmdline(pid) for pid in children)
         parent.send_signal(signum)
         assert parent.wait(timeout=20) == returncode
-        assert _wait(lambda: not any(_alive(pid) for pid in children), 15), [
+        # A worker killed before its initializer ran learns of it once the initializer runs, after the spawned
+        # process has imported the package: seconds on an idle machine, and over 15 s on 2 loaded cores.
+        assert _wait(lambda: not any(_alive(pid) for pid in children), 90), [
             _cmdline(pid) for pid in children if _alive(pid)
         ]
     finally:
