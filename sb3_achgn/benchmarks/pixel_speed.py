@@ -1,8 +1,8 @@
 """Section ``pixels`` of the speed benchmark: wall-clock of one gradient step of the pixel world models.
 
 Each pixel model (at each frame size; ``name:encoder`` entries pick the encoder, ``stacked`` by default) against
-the state-vector AC-HGN on the same system, batch and window length,
-alternating rounds in one process, medians over repeats. A step is what :class:`WorldModelTrainer.train_step` does:
+the state-vector AC-HGN on the same system, batch and window length, alternating rounds in one process, medians
+over repeats. A step is what :class:`WorldModelTrainer.train_step` does:
 loss over the unrolled window, backward, clipping and an AdamW step. Frames are random here: the cost does not depend
 on what they show, once denormal floats are flushed (``torch.set_flush_denormal``), which the section does as the
 pixel benchmark does; without it, a decoder trained on dark frames ran 4.7x slower per step on this CPU.
@@ -46,14 +46,14 @@ def bench_pixels(
     actions = th.rand(batch, steps, reference.act_dim, generator=generator) * 2 - 1
     states = th.randn(batch, steps + 1, reference.obs_dim, generator=generator)
     candidates[REFERENCE] = (WorldModelTrainer(reference, progress_bar=False), states, actions)
-    encoders: dict[str, str] = {}
+    labels: dict[str, tuple[str, str | None, int | None]] = {REFERENCE: (REFERENCE, None, None)}  # model, encoder, S
     for size in frame_sizes:
         for entry in models:
             name, _, encoder = entry.partition(":")
-            encoders[entry] = encoder or "stacked"
-            model = make_pixel_world_model(name, system=system, frame_size=size, encoder=encoders[entry])
+            model = make_pixel_world_model(name, system=system, frame_size=size, encoder=encoder or "stacked")
             frames = th.rand(batch, steps + 1, model.obs_dim, generator=generator)
             candidates[f"{entry}@{size}"] = (WorldModelTrainer(model, progress_bar=False), frames, actions)
+            labels[f"{entry}@{size}"] = (name, encoder or "stacked", size)
     for trainer, observations, acts in candidates.values():
         trainer.train_step(observations, acts)  # warm-up
     times: dict[str, list[float]] = {key: [] for key in candidates}
@@ -63,9 +63,9 @@ def bench_pixels(
     medians = {key: statistics.median(runs) for key, runs in times.items()}
     rows = [
         {
-            "model": key.split("@")[0].partition(":")[0],
-            "encoder": encoders.get(key.split("@")[0]),
-            "frame_size": int(key.split("@")[1]) if "@" in key else None,
+            "model": labels[key][0],
+            "encoder": labels[key][1],
+            "frame_size": labels[key][2],
             "ms_per_step": 1e3 * seconds,
             "ratio": seconds / medians[REFERENCE],
             "runs_ms": [1e3 * run for run in times[key]],
