@@ -33,10 +33,12 @@ from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.tables import markdown_table
 
 PROG = "python -m sb3_achgn.benchmarks.pixel_seeds"
-REPORT = "pixels.json"
+RUN_REPORT = "pixels"
+"""The name of a pixel benchmark run's report (``pixels.json`` / ``pixels.md``), which the benchmark writes."""
+REPORT = f"{RUN_REPORT}.json"
 """The file of a pixel benchmark run that this reads (its protocol and rows)."""
 PER_STEP = "per_step.csv"
-"""A run's pixel MSE per predicted step (columns :data:`PER_STEP_COLUMNS`)."""
+"""A run's pixel MSE per predicted step (columns :data:`PER_STEP_COLUMNS`), which the benchmark writes."""
 PER_STEP_COLUMNS = ("system", "model", "step", "pixel_mse")
 STATIC = "last_frame"
 """The pixel benchmark's row that predicts the last seed frame throughout (no model to compare)."""

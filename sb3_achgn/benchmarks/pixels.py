@@ -36,7 +36,7 @@ from scipy import stats
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
-from sb3_achgn.benchmarks.pixel_seeds import STATIC, combine
+from sb3_achgn.benchmarks.pixel_seeds import PER_STEP, RUN_REPORT, STATIC, combine
 from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, sample_initial_states, system_energy
 from sb3_achgn.data.render import VIEW_MARGIN
 from sb3_achgn.envs import get_physics_spec
@@ -377,13 +377,13 @@ def run(
         ]
     )
     table.to_csv(output / "results.csv", index=False)
-    per_step.to_csv(output / "per_step.csv", index=False)
+    per_step.to_csv(output / PER_STEP, index=False)
     for system, result in zip(systems, results, strict=True):
         frames_figure(system, result, protocol, output / f"frames_{system}.png")
     per_step_figure(per_step, output / "pixel_mse_per_step.png")
     machine = machine_info()
     report = {"command": command, "protocol": asdict(protocol), "machine": machine, "rows": table.to_dict("records")}
-    publish(output, "pixels", report, markdown(table, protocol, command, machine))
+    publish(output, RUN_REPORT, report, markdown(table, protocol, command, machine))
     return report
 
 
