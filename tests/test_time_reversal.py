@@ -1,10 +1,14 @@
 """AC-HGN with the time-reversal symmetry built in (``time_reversal=True``): exact properties on tiny models."""
 
+import gymnasium as gym
 import pytest
 import torch as th
 
+from sb3_achgn.dyna import ACHGNDyna
+from sb3_achgn.envs.task_functions import task_functions
 from sb3_achgn.world_models import (
     WorldModelEnsemble,
+    WorldModelUnavailableError,
     autograd_input_gradient,
     load_world_model,
     make_world_model,
@@ -148,3 +152,27 @@ def test_the_mechanical_hamiltonian_is_a_kinetic_plus_a_potential_energy():
 def test_unknown_hamiltonian_forms_name_the_valid_ones():
     with pytest.raises(ValueError, match="'mlp' or 'mechanical'"):
         make_world_model("achgn", system="pendulum", hamiltonian_form="separable")
+
+
+def test_a_gymnasium_task_with_coordinates_gives_the_observation_layout(tmp_path):
+    """Pendulum-v1 is no sb3_achgn system, but its observation is (cos, sin, speed): ``achgn_mech`` (time reversal
+    on) takes its layout from the task's coordinates, from an env as in a Dyna, and a checkpoint rebuilds it."""
+    env = gym.make("Pendulum-v1")
+    model = make_world_model("achgn_mech", env=env, **SMALL)
+    assert model.physics_spec is task_functions("Pendulum-v1").coordinates
+    assert model.reversal_signs.tolist() == [1, 1, -1] and model.dt == 0.05
+    model.eval()
+    x = th.randn(5, 3, generator=th.Generator().manual_seed(0))
+    th.testing.assert_close(model.encode(x * model.reversal_signs), model.reverse_latent(model.encode(x)))
+    save_world_model(model, tmp_path / "model.pt")
+    again = load_world_model(tmp_path / "model.pt")
+    again.eval()
+    actions = th.rand(5, 4, 1, generator=th.Generator().manual_seed(1)) * 2 - 1
+    th.testing.assert_close(again.rollout(x[:, None], actions), model.rollout(x[:, None], actions), rtol=0, atol=0)
+    dyna = ACHGNDyna(
+        "MlpPolicy", "Pendulum-v1", world_model="achgn_mech", world_model_kwargs=SMALL, ensemble_size=2, n_elites=1
+    )
+    assert dyna.world_model.physics_spec is task_functions("Pendulum-v1").coordinates
+    with pytest.raises(WorldModelUnavailableError, match="Pendulum-v1"):  # a task without coordinates
+        make_world_model("achgn_mech", env=gym.make("InvertedPendulum-v5"), **SMALL)
+    assert make_world_model("achgn", env=env, **SMALL).physics_spec is None  # no time reversal: no spec needed

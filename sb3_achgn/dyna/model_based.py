@@ -205,11 +205,15 @@ class WorldModelMixin(DynaArchiveMixin):
 
     def _world_model_spec(self, spec: PhysicsSpec | None) -> PhysicsSpec | None:
         """The spec the world model is built with: the system's; on a Gymnasium task, its coordinates
-        (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a spec (the LNN), else None."""
+        (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a spec (the LNN, ``achgn_mech``),
+        else None."""
         if spec is not None or self._task is None:  # a system, or frames (no task functions)
             return spec
-        cls = self.world_model_class or world_model_class(self.world_model_name)[0]
-        return task_coordinates(cls, self._task.env_id)
+        if self.world_model_class is not None:
+            cls, preset = self.world_model_class, {}
+        else:
+            cls, preset = world_model_class(self.world_model_name)
+        return task_coordinates(cls, self._task.env_id, {**preset, **self.world_model_kwargs})
 
     def _setup_model(self) -> None:
         super()._setup_model()

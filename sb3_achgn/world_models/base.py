@@ -33,6 +33,7 @@ system, which is what :func:`~sb3_achgn.world_models.save_world_model` writes.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import torch as th
@@ -56,8 +57,16 @@ class WorldModel(nn.Module, ABC):
     """``"absolute"`` or ``"delta"`` (see the module docstring); models whose latent state is the observation itself
     (DNN, LNN) decode exactly, where both are the same."""
     needs_physics_spec: ClassVar[bool] = False
+    """Whether every model of the class reads (q, q_dot) off the observation through a :class:`PhysicsSpec` (the
+    LNN); :meth:`needs_spec` says it for one set of hyperparameters."""
     default_learning_rate: ClassVar[float] = 1e-3
     """What the trainer uses unless it is given a learning rate."""
+
+    @classmethod
+    def needs_spec(cls, params: Mapping[str, Any]) -> bool:
+        """Whether a model of this class built with the hyperparameters ``params`` needs a :class:`PhysicsSpec`."""
+        del params
+        return cls.needs_physics_spec
 
     def __init__(
         self,

@@ -19,7 +19,8 @@ One class, ``HamiltonianGenerativeNetwork``, with switches; the registry names i
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import torch as th
 from torch import nn
@@ -123,6 +124,11 @@ class HamiltonianGenerativeNetwork(WorldModel):
 
     name = "achgn"
     default_learning_rate = 3e-3  # the encoder-decoder learns faster than at 1e-3 (cart2pole, 1000 steps)
+
+    @classmethod
+    def needs_spec(cls, params: Mapping[str, Any]) -> bool:
+        """``time_reversal`` reads the observation's layout (which entries are velocities) off the spec."""
+        return bool(params.get("time_reversal", False)) or super().needs_spec(params)
 
     def __init__(
         self,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -20,7 +21,7 @@ class UnknownWorldModelError(ValueError):
 
 
 class WorldModelUnavailableError(ValueError):
-    """A world model asked for an environment it cannot model (LNN without a physics spec)."""
+    """A world model asked for an environment it cannot model (LNN or ``achgn_mech`` without a physics spec)."""
 
 
 def register_world_model(name: str, cls: type[WorldModel], **preset: Any) -> None:
@@ -48,10 +49,13 @@ def _from_env(env: gym.Env) -> tuple[int, int, float, PhysicsSpec | None]:
     return obs_dim, act_dim, dt, getattr(unwrapped, "physics_spec", None)
 
 
-def task_coordinates(cls: type[WorldModel], env_id: str | None) -> PhysicsSpec | None:
-    """A Gymnasium task's coordinates (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model class that
-    needs a :class:`PhysicsSpec` (``needs_physics_spec``: the LNN); None for any other class or task."""
-    task = task_functions(env_id) if cls.needs_physics_spec else None
+def task_coordinates(
+    cls: type[WorldModel], env_id: str | None, params: Mapping[str, Any] | None = None
+) -> PhysicsSpec | None:
+    """A Gymnasium task's coordinates (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a
+    :class:`PhysicsSpec` (``cls.needs_spec(params)``: the LNN, ``achgn_mech``'s time reversal); None for any other
+    model or task. ``params``: the model's hyperparameters, its registry preset included."""
+    task = task_functions(env_id) if cls.needs_spec(params or {}) else None
     return task.coordinates if task is not None else None
 
 
@@ -84,6 +88,7 @@ def make_world_model(
     :param kwargs: the model's hyperparameters, on top of the name's preset.
     """
     cls, preset = world_model_class(name)
+    params = {**preset, **kwargs}
     spec: PhysicsSpec | None = None
     if system is not None:
         spec = _spec_of(system)
@@ -91,17 +96,17 @@ def make_world_model(
     elif env is not None:
         obs_dim, act_dim, dt, spec = _from_env(env)
         if spec is None:
-            spec = task_coordinates(cls, env.spec.id if env.spec is not None else None)
+            spec = task_coordinates(cls, env.spec.id if env.spec is not None else None, params)
     if obs_dim is None or act_dim is None or dt is None:
         raise ValueError("make_world_model needs system=, env=, or all of obs_dim=, act_dim= and dt=")
-    if cls.needs_physics_spec and spec is None:
-        others = ", ".join(n for n, (c, _) in WORLD_MODELS.items() if not c.needs_physics_spec)
+    if cls.needs_spec(params) and spec is None:
+        others = ", ".join(n for n, (c, p) in WORLD_MODELS.items() if not c.needs_spec(p))
         tasks = ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
         raise WorldModelUnavailableError(
             f"{name} needs the system's generalized coordinates, actuated coordinates and action scale "
             f"(a PhysicsSpec), which the seven sb3_achgn systems and {tasks} provide (system= or env=). "
             f"Models that run anywhere: {others}."
         )
-    model = cls(obs_dim, act_dim, dt, physics_spec=spec, **{**preset, **kwargs})
+    model = cls(obs_dim, act_dim, dt, physics_spec=spec, **params)
     model.name = name  # the registry name, which `config` records (one class serves several names)
     return model
