@@ -65,7 +65,7 @@ def test_the_same_seed_gives_the_same_numbers(runs) -> None:
 
 
 def test_unknown_models_are_refused_with_the_valid_names() -> None:
-    with pytest.raises(SystemExit, match="valid: pixel_achgn, pixel_hgn, pixel_dnn"):
+    with pytest.raises(SystemExit, match="valid: pixel_achgn, pixel_achgn_mech, pixel_hgn, pixel_dnn"):
         pixels.main(["--models", "pixel_lnn"])
 
 

@@ -69,6 +69,24 @@ def test_hamiltonian_step_is_euler_on_the_learned_h_with_a_force_that_vanishes_a
     assert th.allclose(pushed[:, n:] - expected[:, n:], model.force(latent, th.ones(4, 1, dtype=th.float64)))
 
 
+def test_the_mechanical_h_is_a_kinetic_energy_in_p_plus_a_potential_and_the_step_is_euler_on_it() -> None:
+    """pixel_achgn_mech: H(q, p) = |A(q) p|^2 / 2 + V(q), so H(q, 0) = V(q), H is even in p and its kinetic part
+    scales with |p|^2; the latent step is Euler on that H (autograd's gradient) plus the zero-force push."""
+    model = _model("pixel_achgn_mech", encoder="per_frame").double()
+    n = model.latent_dim
+    q, p = th.randn(5, n, dtype=th.float64), th.randn(5, n, dtype=th.float64)
+    potential = model.hamiltonian(th.cat([q, th.zeros_like(p)], -1))
+    kinetic = model.hamiltonian(th.cat([q, p], -1)) - potential
+    assert float(kinetic.min()) >= 0.0 and float(kinetic.max()) > 1e-6
+    th.testing.assert_close(model.hamiltonian(th.cat([q, -p], -1)) - potential, kinetic, rtol=0, atol=1e-12)
+    th.testing.assert_close(model.hamiltonian(th.cat([q, 3 * p], -1)) - potential, 9 * kinetic, rtol=1e-10, atol=0)
+    latent, action = th.cat([q, p], -1), th.rand(5, 1, dtype=th.float64) * 2 - 1
+    grad = autograd_input_gradient(model.hamiltonian, latent)
+    expected = th.cat([q + model.dt * grad[:, n:], p - model.dt * grad[:, :n] + model.force(latent, action)], -1)
+    th.testing.assert_close(model.step(latent, action), expected, rtol=0, atol=1e-12)
+    assert model.config["kwargs"]["hamiltonian_form"] == "mechanical"
+
+
 def test_hgn_ignores_the_actions_and_the_dnn_has_no_hamiltonian() -> None:
     hgn = _model("pixel_hgn")
     observations, actions = _window()
@@ -145,6 +163,10 @@ def test_bad_input_is_refused_with_the_fix() -> None:
         make_pixel_world_model("pixel_achgn", system="pendulum", frame_size=24)
     with pytest.raises(ValueError, match="Valid names: pixel_achgn"):
         make_pixel_world_model("pixel_lnn", system="pendulum")
+    with pytest.raises(ValueError, match="hamiltonian_form must be one of mlp, mechanical"):
+        make_pixel_world_model("pixel_achgn", system="pendulum", hamiltonian_form="quadratic")
+    with pytest.raises(ValueError, match="needs dynamics='hamiltonian'"):
+        make_pixel_world_model("pixel_dnn", system="pendulum", hamiltonian_form="mechanical")
     model = _model("pixel_dnn")
     observations, actions = _window(steps=2)
     with pytest.raises(ValueError, match="at least 3 steps"):

@@ -302,7 +302,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--systems", default="pendulum,cartpole", help="comma-separated systems or 'all'")
     parser.add_argument(
         "--models",
-        default=",".join(PIXEL_WORLD_MODELS),
+        default="pixel_achgn,pixel_hgn,pixel_dnn",
         help="comma-separated pixel models; name:encoder gives one model its own encoder (pixel_dnn:stacked)",
     )
     parser.add_argument("--output", type=Path, default=None, help="folder (default: runs/pixels-<time>)")

@@ -17,14 +17,15 @@ The encoder is HGN's by default, one network over the k frames stacked as channe
 ``encoder="per_frame"`` encodes each frame alone to its positions and reads the momenta from their motion.
 
 Decoding is absolute: the delta decoding of the state models (x_0 + d(s_t) - d(s_0)) would superimpose two
-pictures of the chain. The three registered names (:data:`PIXEL_WORLD_MODELS`):
+pictures of the chain. The registered names (:data:`PIXEL_WORLD_MODELS`):
 
-===============  ==============================================================================================
-``pixel_achgn``  s = (q, p) in R^{2n}; q' = q + dt dH/dp, p' = p - dt dH/dq + A(s, a) - A(s, 0); frames decoded
-                 from q alone (HGN's decoder), so p must carry the velocity
-``pixel_hgn``    the same without the action force (no input for the agent's push)
-``pixel_dnn``    the same encoder and decoder, latent step s' = s + MLP(s, a), frames decoded from all of s
-===============  ==============================================================================================
+=====================  ========================================================================================
+``pixel_achgn``        s = (q, p) in R^{2n}; q' = q + dt dH/dp, p' = p - dt dH/dq + A(s, a) - A(s, 0); frames
+                       decoded from q alone (HGN's decoder), so p must carry the velocity
+``pixel_achgn_mech``   the same with a mechanical H = |A(q) p|^2 / 2 + V(q) (``hamiltonian_form="mechanical"``)
+``pixel_hgn``          the same as ``pixel_achgn`` without the action force (no input for the agent's push)
+``pixel_dnn``          the same encoder and decoder, latent step s' = s + MLP(s, a), frames decoded from all of s
+=====================  ========================================================================================
 
 All three are variational auto-encoders trained with GECO (:class:`~sb3_achgn.world_models.GECO`): minimise the KL
 of the encoder subject to the per-pixel mean squared error of the unrolled frames staying below ``k_reconstruction``
@@ -44,7 +45,7 @@ from sb3_achgn.data.dataset import Windows
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
 from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.geco import GECO
-from sb3_achgn.world_models.hamiltonian import HamiltonianMLP
+from sb3_achgn.world_models.hamiltonian import HamiltonianMLP, MechanicalHamiltonian
 from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import mlp, zero_force
 from sb3_achgn.world_models.registry import UnknownWorldModelError
@@ -53,6 +54,7 @@ CHANNELS = 3
 """RGB frames."""
 
 DYNAMICS = ("hamiltonian", "mlp")
+HAMILTONIAN_FORMS = ("mlp", "mechanical")
 ENCODERS = ("stacked", "per_frame")
 
 
@@ -190,6 +192,11 @@ class PixelWorldModel(WorldModel):
     :param conv_width: channels of the first convolution (doubled once, as the frames shrink).
     :param hidden_size: width of the encoder's and decoder's fully connected layer.
     :param hamiltonian_sizes: hidden widths of H (and of the DNN's latent MLP).
+    :param hamiltonian_form: ``"mlp"`` (any scalar network H(q, p), HGN's) or ``"mechanical"``
+        (:class:`~sb3_achgn.world_models.hamiltonian.MechanicalHamiltonian`: a kinetic energy quadratic in p plus a
+        potential of q, with its gradient from autograd). The latent q of the per-frame encoder is a configuration
+        read off one frame, so the mechanical form applies to it as to a state's coordinates. The time reversal of
+        the state models does not: which pixels would be negated?
     :param time_scale: the latent clock runs ``time_scale`` times faster than the environment's.
     :param integrator: ``"euler"`` (the paper's) or ``"leapfrog"``.
     :param encoder: ``"stacked"`` (HGN's: one convolutional network over the k frames stacked as channels, to the
@@ -220,6 +227,7 @@ class PixelWorldModel(WorldModel):
         conv_width: int = 32,
         hidden_size: int = 256,
         hamiltonian_sizes: tuple[int, ...] = (128, 128),
+        hamiltonian_form: str = "mlp",
         time_scale: float = 1.0,
         integrator: str = "euler",
         encoder: str = "stacked",
@@ -233,6 +241,11 @@ class PixelWorldModel(WorldModel):
             raise ValueError(f"action_mode must be 'embedding' or 'none', got {action_mode!r}")
         if integrator not in INTEGRATORS:
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
+        if hamiltonian_form not in HAMILTONIAN_FORMS:
+            valid = ", ".join(HAMILTONIAN_FORMS)
+            raise ValueError(f"hamiltonian_form must be one of {valid}, got {hamiltonian_form!r}")
+        if hamiltonian_form == "mechanical" and dynamics != "hamiltonian":
+            raise ValueError("hamiltonian_form='mechanical' shapes H: it needs dynamics='hamiltonian'")
         if n_encoder_frames < 1:
             raise ValueError(f"n_encoder_frames must be at least 1, got {n_encoder_frames}")
         if encoder not in ENCODERS:
@@ -244,8 +257,8 @@ class PixelWorldModel(WorldModel):
         self._record_config(
             frame_size=frame_size, n_encoder_frames=n_encoder_frames, latent_dim=latent_dim, dynamics=dynamics,
             action_mode=action_mode, conv_width=conv_width, hidden_size=hidden_size,
-            hamiltonian_sizes=hamiltonian_sizes, time_scale=time_scale, integrator=integrator, encoder=encoder,
-            k_reconstruction=k_reconstruction, geco_kwargs=geco_kwargs,
+            hamiltonian_sizes=hamiltonian_sizes, hamiltonian_form=hamiltonian_form, time_scale=time_scale,
+            integrator=integrator, encoder=encoder, k_reconstruction=k_reconstruction, geco_kwargs=geco_kwargs,
         )  # fmt: skip
         self.frame_size, self.latent_dim, self.dynamics = frame_size, latent_dim, dynamics
         self.action_mode, self.time_scale, self.integrator = action_mode, time_scale, integrator
@@ -260,11 +273,14 @@ class PixelWorldModel(WorldModel):
         decoded_from = n if dynamics == "hamiltonian" else 2 * n
         self.decoder = ConvDecoder(frame_size, decoded_from, conv_width, hidden_size)
         sizes = tuple(hamiltonian_sizes)
-        self.hamiltonian_net: HamiltonianMLP | None = None
+        self.hamiltonian_net: HamiltonianMLP | MechanicalHamiltonian | None = None
         self.action_net: nn.Sequential | None = None
         self.latent_net: nn.Sequential | None = None
         if dynamics == "hamiltonian":
-            self.hamiltonian_net = HamiltonianMLP(2 * n, sizes, "softplus")
+            if hamiltonian_form == "mechanical":
+                self.hamiltonian_net = MechanicalHamiltonian(n, 0, sizes, "softplus")
+            else:
+                self.hamiltonian_net = HamiltonianMLP(2 * n, sizes, "softplus")
             if action_mode == "embedding":
                 self.action_net = mlp(2 * n + act_dim, n, sizes, "silu")
         else:
@@ -389,6 +405,7 @@ class PixelWorldModel(WorldModel):
 
 PIXEL_WORLD_MODELS: dict[str, dict[str, Any]] = {
     "pixel_achgn": {"dynamics": "hamiltonian", "action_mode": "embedding"},
+    "pixel_achgn_mech": {"dynamics": "hamiltonian", "action_mode": "embedding", "hamiltonian_form": "mechanical"},
     "pixel_hgn": {"dynamics": "hamiltonian", "action_mode": "none"},
     "pixel_dnn": {"dynamics": "mlp"},
 }
