@@ -38,7 +38,8 @@ from sb3_achgn.world_models import (
     check_spaces,
     make_world_model,
 )
-from sb3_achgn.world_models.pixels import CHANNELS, PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
+from sb3_achgn.world_models.convolutions import CHANNELS
+from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
 from sb3_achgn.world_models.registry import task_coordinates, world_model_class
 
 SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")

@@ -27,13 +27,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from sb3_achgn.dyna.imagination import ModelEnv
-from sb3_achgn.world_models.pixels import (
-    CHANNELS,
-    PixelWorldModel,
-    conv_widths,
-    frames_to_stack_channels,
-    stacks_to_frames,
-)
+from sb3_achgn.world_models.convolutions import CHANNELS, conv_widths
+from sb3_achgn.world_models.pixels import PixelWorldModel, frames_to_stack_channels, stacks_to_frames
 
 
 class PixelFeatures(BaseFeaturesExtractor):
