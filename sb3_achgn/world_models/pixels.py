@@ -27,7 +27,7 @@ pictures of the chain. The registered names (:data:`PIXEL_WORLD_MODELS`):
 ``pixel_dnn``          the same encoder and decoder, latent step s' = s + MLP(s, a), frames decoded from all of s
 =====================  ========================================================================================
 
-All three are variational auto-encoders trained with GECO (:class:`~sb3_achgn.world_models.GECO`): minimise the KL
+All four are variational auto-encoders trained with GECO (:class:`~sb3_achgn.world_models.GECO`): minimise the KL
 of the encoder subject to the per-pixel mean squared error of the unrolled frames staying below ``k_reconstruction``
 (as a relative constraint, ``mse / k_reconstruction - 1``, so that the multiplier moves at the pace GECO intends).
 """
