@@ -105,3 +105,24 @@ def test_runs_that_cannot_be_combined_are_refused(folders, tmp_path) -> None:
         pixel_seeds.main([str(tmp_path)])
     with pytest.raises(SystemExit, match="reference model 'pixel_lnn' is in none of the runs"):
         pixel_seeds.main([*map(str, folders), "--reference", "pixel_lnn", "--output", str(tmp_path / "out")])
+
+
+def test_a_run_that_adds_a_model_to_a_seed_is_pooled_with_it(folders, tmp_path) -> None:
+    """A later run of seeds 0 and 1 with another model on the same frames (the same held-frame MSE): its model is
+    paired with the earlier runs' models of those seeds; the held-frame row counts once."""
+    added = {0: 0.0030, 1: 0.0033}
+    for seed, value in added.items():
+        write_run(tmp_path / f"mech{seed}", seed, {"last_frame": MSE[seed]["last_frame"], "pixel_achgn_mech": value})
+    runs = [*folders, tmp_path / "mech0", tmp_path / "mech1"]
+    _, table, per_step = pixel_seeds.read_runs(runs)
+    assert (table["model"] == "last_frame").sum() == 3
+    assert not per_step.duplicated(["system", "model", "seed", "step"]).any()
+    (pair,) = pixel_seeds.paired(table[table["model"] != "pixel_achgn"], "pixel_achgn_mech").to_dict("records")
+    ratios = np.array([added[seed] / MSE[seed]["pixel_dnn"] for seed in added])
+    assert pair["model"] == "pixel_dnn" and pair["seeds"] == "0 1"
+    assert pair["ratio"] == pytest.approx(ratios.mean()) and pair["reference_lower"] == "2 of 2"
+    write_run(tmp_path / "other_frames", 2, {"last_frame": 0.0125, "pixel_achgn_mech": 0.003})
+    with pytest.raises(SystemExit, match="runs of pendulum with seed 2 drew different frames"):
+        pixel_seeds.main([*map(str, folders), str(tmp_path / "other_frames")])
+    with pytest.raises(SystemExit, match="both hold pixel_achgn_mech"):
+        pixel_seeds.main([*map(str, runs), str(tmp_path / "mech0")])

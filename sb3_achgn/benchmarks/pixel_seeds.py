@@ -3,7 +3,8 @@
 One seed of the pixel benchmark (:mod:`sb3_achgn.benchmarks.pixels`) trains every model once, on one draw of the
 data: its confidence intervals are over test windows and say nothing of how much the error moves when the data and
 the initial weights are drawn again. This reads the output folders of runs that differ in ``--seed`` only (made
-one by one, on several machines, or by ``pixels --seeds``) and reports, per system and model:
+one by one, on several machines, or by ``pixels --seeds``; runs that add models to a seed are pooled with it) and
+reports, per system and model:
 
 - the pixel MSE of each seed, their mean and its 95% Student-t interval over seeds;
 - beside a reference model (``--reference``, the first model by default), the per-seed ratio of the reference's MSE
@@ -51,8 +52,11 @@ def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame, pd.Dat
     """The common protocol (without its seed), every row and every per-step error (``per_step.csv``, where a folder
     has one), each with a ``seed`` column, of the runs in ``folders``.
 
+    Runs with the same system and seed are pooled where they trained other models on the same frames
+    (:func:`_merge_seeds`): a model added to a seed later is paired with the others of that seed.
+
     :raises ValueError: a folder holds no pixel benchmark run, the runs' protocols differ in more than the seed, or
-        two runs have the same seed for the same system.
+        two runs of a system and seed hold the same model or drew different frames.
     """
     if not folders:
         raise ValueError("no runs to combine: pass the output folders of pixel benchmark runs")
@@ -77,13 +81,31 @@ def read_runs(folders: list[Path]) -> tuple[dict[str, Any], pd.DataFrame, pd.Dat
                 f"{folders[0]} and {folder} ran different protocols ({', '.join(differ)} differ); "
                 "combine runs that differ in --seed only"
             )
-    table = pd.concat(tables, ignore_index=True)
-    repeated = table[table["model"] == STATIC].duplicated(["system", "seed"])
-    if repeated.any():
-        twice = table[table["model"] == STATIC][repeated].iloc[0]
-        raise ValueError(f"two runs of {twice['system']} with seed {twice['seed']}: pass each run once")
+    table = _merge_seeds(pd.concat(tables, ignore_index=True))
     per_step = pd.concat(steps, ignore_index=True) if steps else pd.DataFrame(columns=[*PER_STEP_COLUMNS, "seed"])
-    return protocols[0], table, per_step
+    return protocols[0], table, per_step.drop_duplicates(["system", "model", "seed", "step"], ignore_index=True)
+
+
+def _merge_seeds(table: pd.DataFrame) -> pd.DataFrame:
+    """One table from runs of which several may share a system and seed: such runs trained other models on the same
+    frames (their held-frame rows, :data:`STATIC`, agree to the digit), and their rows are pooled.
+
+    :raises ValueError: two runs of a system and seed hold the same model, or drew different frames.
+    """
+    repeated = table[table["model"] != STATIC].duplicated(["system", "seed", "model"])
+    if repeated.any():
+        twice = table[table["model"] != STATIC][repeated].iloc[0]
+        raise ValueError(
+            f"two runs of {twice['system']} with seed {twice['seed']} both hold {twice['model']}: pass each run once"
+        )
+    static = table[table["model"] == STATIC]
+    for (system, seed), group in static.groupby(["system", "seed"]):
+        if group["pixel_mse"].nunique() > 1:
+            raise ValueError(
+                f"runs of {system} with seed {seed} drew different frames (held-frame MSE "
+                f"{' and '.join(f'{v:.6f}' for v in group['pixel_mse'])}): combine runs of one code version"
+            )
+    return table.drop(static.index[static.duplicated(["system", "seed"])]).reset_index(drop=True)
 
 
 def trained_horizon(protocol: dict[str, Any]) -> int:
