@@ -92,9 +92,10 @@ def _merge_seeds(table: pd.DataFrame) -> pd.DataFrame:
 
     :raises ValueError: two runs of a system and seed hold the same model, or drew different frames.
     """
-    repeated = table[table["model"] != STATIC].duplicated(["system", "seed", "model"])
+    models = table[table["model"] != STATIC]
+    repeated = models.duplicated(["system", "seed", "model"])
     if repeated.any():
-        twice = table[table["model"] != STATIC][repeated].iloc[0]
+        twice = models[repeated].iloc[0]
         raise ValueError(
             f"two runs of {twice['system']} with seed {twice['seed']} both hold {twice['model']}: pass each run once"
         )

@@ -50,10 +50,11 @@ def bench_pixels(
     for size in frame_sizes:
         for entry in models:
             name, _, encoder = entry.partition(":")
-            model = make_pixel_world_model(name, system=system, frame_size=size, encoder=encoder or "stacked")
+            encoder = encoder or "stacked"
+            model = make_pixel_world_model(name, system=system, frame_size=size, encoder=encoder)
             frames = th.rand(batch, steps + 1, model.obs_dim, generator=generator)
             candidates[f"{entry}@{size}"] = (WorldModelTrainer(model, progress_bar=False), frames, actions)
-            labels[f"{entry}@{size}"] = (name, encoder or "stacked", size)
+            labels[f"{entry}@{size}"] = (name, encoder, size)
     for trainer, observations, acts in candidates.values():
         trainer.train_step(observations, acts)  # warm-up
     times: dict[str, list[float]] = {key: [] for key in candidates}
