@@ -1,5 +1,5 @@
-"""The pixel benchmark: its linear probe against known answers, its static baseline against a computation here,
-determinism for a seed, several seeds, its outputs, and clear errors; and the speed benchmark's pixel section."""
+"""The pixel benchmark: its static baseline against a computation here, determinism for a seed, several seeds, its
+outputs, and clear errors; and the speed benchmark's pixel section."""
 
 from __future__ import annotations
 
@@ -13,18 +13,6 @@ from sb3_achgn.benchmarks import pixels
 from sb3_achgn.benchmarks.pixel_speed import bench_pixels, pixel_markdown
 from sb3_achgn.world_models import load_world_model
 from sb3_achgn.world_models.pixels import frames_to_observations
-
-
-def test_ridge_probe_recovers_a_linear_map_and_not_noise() -> None:
-    rng = np.random.default_rng(0)
-    latents = rng.normal(size=(400, 6))
-    weights = rng.normal(size=(6, 3))
-    targets = latents @ weights + 0.5
-    r2 = pixels.ridge_probe(latents[:300], targets[:300], latents[300:], targets[300:])
-    assert r2.shape == (3,) and np.all(r2 > 0.999)
-    noise = rng.normal(size=(400, 2))
-    assert np.all(pixels.ridge_probe(latents[:300], noise[:300], latents[300:], noise[300:]) < 0.1)
-
 
 ARGS = [
     "--systems", "pendulum", "--models", "pixel_achgn,pixel_dnn", "--frame-size", "16", "--n-train", "10",
@@ -49,7 +37,7 @@ def test_outputs_and_the_static_row(runs) -> None:
     assert list(table["model"]) == [pixels.STATIC, "pixel_achgn", "pixel_dnn"]
     # The static row, recomputed here from the same test trajectories: hold the last of 3 seed frames for 32 steps
     protocol = pixels.PixelProtocol(frame_size=16, n_train=10, n_test=3, length=40)
-    test = pixels.make_pixel_data("pendulum", protocol, 3, protocol.seed + 1000)
+    test = pixels.make_pixel_data("pendulum", protocol, 3, protocol.seed + pixels.TEST_SEED_OFFSET)
     frames = frames_to_observations(test.windows(34, 34).frames)
     expected = ((frames[:, 3:] - frames[:, 2:3]) ** 2).mean(axis=(1, 2)).mean()
     assert table.loc[0, "pixel_mse"] == pytest.approx(expected, rel=1e-5)

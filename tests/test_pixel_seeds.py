@@ -12,8 +12,12 @@ from scipy import stats
 
 from sb3_achgn.benchmarks import pixel_seeds
 from sb3_achgn.benchmarks.common import machine_info
+from sb3_achgn.benchmarks.pixel_probes import true_state_probe
 
-PROTOCOL = {"frame_size": 32, "n_encoder_frames": 3, "gradient_steps": 100, "window_steps": 12, "encoder": "stacked"}
+PROTOCOL = {
+    "frame_size": 32, "n_encoder_frames": 3, "gradient_steps": 100, "window_steps": 12, "window_stride": 4,
+    "encoder": "stacked", "n_train": 12, "n_test": 4, "length": 30, "cart_range": 0.5,
+}  # fmt: skip
 MSE = {  # seed -> model -> pixel MSE of a run of the pendulum
     0: {"last_frame": 0.010, "pixel_achgn": 0.0040, "pixel_dnn": 0.0050},
     1: {"last_frame": 0.011, "pixel_achgn": 0.0045, "pixel_dnn": 0.0044},
@@ -76,8 +80,15 @@ def test_means_intervals_and_paired_ratios_match_a_computation_here(folders, tmp
     assert pair["ratio_within"] == pytest.approx(within.mean()) and pair["ratio_beyond"] == pytest.approx(beyond.mean())
     assert pair["within_lower"] == f"{int((within < 1).sum())} of 3"
     assert "| steps 1-10 " in (tmp_path / "out" / "seeds.md").read_text()
-    for name in ("seeds.csv", "paired.csv", "seeds.md", "seeds.json", "seeds.png"):
+    for name in ("seeds.csv", "paired.csv", "ceiling.csv", "seeds.md", "seeds.json", "seeds.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
+    # the probe's ceiling: the true-state probe on each seed's states, averaged over the three seeds
+    (ceiling,) = report["ceiling"]
+    per_seed = pd.DataFrame([true_state_probe("pendulum", {**PROTOCOL, "seed": seed}) for seed in MSE])
+    assert ceiling["seeds"] == "0 1 2"
+    for column, value in per_seed.mean().items():
+        assert ceiling[column] == pytest.approx(value)
+    assert ceiling["probe_r2_positions"] > 0.999 and ceiling["probe_r2_velocities"] < 0.9
 
 
 def test_pairs_use_the_seeds_both_models_ran(folders, tmp_path) -> None:
@@ -91,7 +102,8 @@ def test_pairs_use_the_seeds_both_models_ran(folders, tmp_path) -> None:
     _, single, _ = pixel_seeds.read_runs(folders[:1])
     summary, pairs = pixel_seeds.seed_summary(single), pixel_seeds.paired(single, "pixel_achgn")
     assert summary["ci95"].isna().all() and pairs["ratio_ci95"].isna().all()
-    text = pixel_seeds.markdown(summary, pairs, "pixel_achgn", PROTOCOL, "command", machine_info())
+    ceiling = pixel_seeds.probe_ceiling(single, PROTOCOL)
+    text = pixel_seeds.markdown(summary, pairs, ceiling, "pixel_achgn", PROTOCOL, "command", machine_info())
     assert "| 0.00400 " in text and "±" not in text
 
 

@@ -10,10 +10,14 @@ reports, per system and model:
 - beside a reference model (``--reference``, the first model by default), the per-seed ratio of the reference's MSE
   to each other model's, on the seeds both ran: its mean with a t-interval, and in how many seeds the reference was
   lower; and the same ratio over the predicted steps a training window unrolls (``window_steps - k + 1``) and over
-  the steps beyond them, from each run's ``per_step.csv``.
+  the steps beyond them, from each run's ``per_step.csv``;
+- the **probe's ceiling**: the same linear probe fitted to the true positions and their rates instead of a latent,
+  on each seed's states (:func:`~sb3_achgn.benchmarks.pixel_probes.true_state_probe`), the mean over seeds. A
+  latent that embeds an angle on a circle shows its velocity only bilinearly, so on the pendulum the velocity's
+  ceiling is near 0 and no model's velocity probe says much there.
 
 Each seed draws its own training and test trajectories, so the comparison within a seed is paired (same frames)
-and the one across seeds is not. Outputs in ``--output``: ``seeds.csv``, ``paired.csv``, ``seeds.md`` /
+and the one across seeds is not. Outputs in ``--output``: ``seeds.csv``, ``paired.csv``, ``ceiling.csv``, ``seeds.md`` /
 ``seeds.json`` and ``seeds.png`` (every seed's MSE per model and system, and their mean).
 """
 
@@ -28,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
+from sb3_achgn.benchmarks.pixel_probes import true_state_probe
 from sb3_achgn.benchmarks.rl_metrics import mean_ci
 from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
@@ -138,6 +143,17 @@ def seed_summary(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def probe_ceiling(table: pd.DataFrame, protocol: dict[str, Any]) -> pd.DataFrame:
+    """One row per system of ``table``: its seeds and the probe's R^2 from the true state
+    (:func:`~sb3_achgn.benchmarks.pixel_probes.true_state_probe`) on each seed's states, the mean over the seeds."""
+    rows = []
+    for system, runs in table.groupby("system", sort=False):
+        seeds = sorted(runs["seed"].unique())
+        scores = pd.DataFrame([true_state_probe(system, {**protocol, "seed": seed}) for seed in seeds])
+        rows.append(dict(system=system, seeds=" ".join(map(str, seeds)), **scores.mean().to_dict()))
+    return pd.DataFrame(rows)
+
+
 def paired(
     table: pd.DataFrame, reference: str, per_step: pd.DataFrame | None = None, horizon: int | None = None
 ) -> pd.DataFrame:
@@ -234,7 +250,13 @@ def _with_interval(values: pd.Series, intervals: pd.Series, digits: int) -> pd.S
 
 
 def markdown(
-    summary: pd.DataFrame, pairs: pd.DataFrame, reference: str, protocol: dict[str, Any], command: str, machine: dict
+    summary: pd.DataFrame,
+    pairs: pd.DataFrame,
+    ceiling: pd.DataFrame,
+    reference: str,
+    protocol: dict[str, Any],
+    command: str,
+    machine: dict,
 ) -> str:
     shown = summary.copy()
     shown["pixel MSE, mean over seeds"] = _with_interval(shown.pop("pixel_mse"), shown.pop("ci95"), 5)
@@ -270,6 +292,17 @@ def markdown(
             f"Paired by seed: the ratio of {reference}'s pixel MSE to each model's (below 1: {reference} is lower). "
             f"Interval: 95% Student-t over seeds.{split}\n\n" + markdown_table(pairs[columns]) + "\n\n"
         )
+    ceiling = ceiling.copy()
+    for column in PROBES[:3]:
+        ceiling[column] = ceiling[column].map(lambda value: f"{value:.3f}")
+    text += (
+        "The probe's ceiling: the same ridge regression fitted to the true positions and their rates over the last "
+        "seed step instead of a latent, on each seed's states, the mean over seeds. Positions and rates reach 1 by "
+        "construction; the velocities reach what a linear map of positions and rates can, which for an angle "
+        "(its cos and sin among the positions) is a bilinear function of them.\n\n"
+        + markdown_table(ceiling[["system", "seeds", *PROBES[:3]]])
+        + "\n\n"
+    )
     return text + machine_line(machine) + "\n"
 
 
@@ -283,9 +316,11 @@ def combine(folders: list[Path], output: Path, reference: str | None = None, com
     models = [model for model in table["model"].unique() if model != STATIC]
     reference = reference or (models[0] if models else STATIC)
     summary, pairs = seed_summary(table), paired(table, reference, per_step, horizon)
+    ceiling = probe_ceiling(table, protocol)
     output.mkdir(parents=True, exist_ok=True)
     summary.to_csv(output / "seeds.csv", index=False)
     pairs.to_csv(output / "paired.csv", index=False)
+    ceiling.to_csv(output / "ceiling.csv", index=False)
     seeds_figure(table, output / "seeds.png")
     machine = machine_info()
     report = {
@@ -295,9 +330,10 @@ def combine(folders: list[Path], output: Path, reference: str | None = None, com
         "reference": reference,
         "summary": summary.to_dict("records"),
         "paired": pairs.to_dict("records"),
+        "ceiling": ceiling.to_dict("records"),
         "machine": machine,
     }
-    publish(output, "seeds", report, markdown(summary, pairs, reference, protocol, command, machine))
+    publish(output, "seeds", report, markdown(summary, pairs, ceiling, reference, protocol, command, machine))
     return report
 
 

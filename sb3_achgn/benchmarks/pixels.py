@@ -36,8 +36,17 @@ from scipy import stats
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
+from sb3_achgn.benchmarks.pixel_probes import (
+    PROBE_STRIDE,
+    TEST_SEED_OFFSET,
+    VALIDATION_SHARE,
+    benchmark_trajectories,
+    probe_scores,
+    probe_targets,
+    ridge_probe,
+)
 from sb3_achgn.benchmarks.pixel_seeds import PER_STEP, RUN_REPORT, STATIC, combine
-from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, sample_initial_states, system_energy
+from sb3_achgn.data import TrajectoryDataset, Windows, system_energy
 from sb3_achgn.data.render import VIEW_MARGIN
 from sb3_achgn.envs import get_physics_spec
 from sb3_achgn.envs.registration import parse_systems
@@ -96,43 +105,15 @@ def _extent(system: str, cart_range: float) -> float:
 
 def make_pixel_data(system: str, protocol: PixelProtocol, n: int, seed: int) -> TrajectoryDataset:
     """``n`` rendered trajectories from whole-range initial states (cart positions within ``cart_range``)."""
-    initial = sample_initial_states(system, n, seed, cart_range=protocol.cart_range)
-    return generate_trajectories(
+    return benchmark_trajectories(
         system,
         n,
         protocol.length,
-        seed=seed,
-        initial_states=initial,
+        seed,
+        protocol.cart_range,
         render=protocol.frame_size,
         render_extent=_extent(system, protocol.cart_range),
     )
-
-
-def probe_targets(dataset: TrajectoryDataset, steps: int, stride: int, k: int) -> np.ndarray:
-    """What the probe predicts at the k-th frame of each window: ``(W, obs_dim + n_positions)``.
-
-    The observation vector (positions: x, cos and sin of each angle; then the velocities), and the rate of change of
-    the positions over the last seed step (``(x_k - x_{k-1}) / dt``). The velocities proper are no linear function
-    of a latent that embeds an angle on a circle: q' = d/dt (cos q, sin q) = q_dot (-sin q, cos q) is bilinear in
-    the angle and q_dot, while the rates are what a latent state (q, p) with p linear in the motion shows.
-    """
-    observations = dataset.windows(steps, stride).observations
-    n_positions = get_physics_spec(dataset.system).n_positions
-    rates = (observations[:, k - 1, :n_positions] - observations[:, k - 2, :n_positions]) / dataset.dt
-    return np.concatenate([observations[:, k - 1], rates], -1)
-
-
-def ridge_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray) -> np.ndarray:
-    """R^2 per target ``(obs_dim,)`` on the test set of a ridge regression (alpha 1e-3, standardized inputs)."""
-    mean, std = train_x.mean(0), train_x.std(0) + 1e-8
-    design = np.c_[(train_x - mean) / std, np.ones(len(train_x))]
-    penalty = 1e-3 * len(train_x) * np.eye(design.shape[1])
-    penalty[-1, -1] = 0.0  # the intercept is not shrunk
-    weights = np.linalg.solve(design.T @ design + penalty, design.T @ train_y)
-    predicted = np.c_[(test_x - mean) / std, np.ones(len(test_x))] @ weights
-    residual = ((test_y - predicted) ** 2).sum(0)
-    total = ((test_y - test_y.mean(0)) ** 2).sum(0)
-    return 1.0 - residual / np.maximum(total, 1e-12)
 
 
 @th.no_grad()
@@ -161,18 +142,17 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
     k, steps = protocol.n_encoder_frames, protocol.window_steps
     test_steps = k - 1 + PREDICTED_STEPS
     data = make_pixel_data(system, protocol, protocol.n_train, protocol.seed)
-    test_data = make_pixel_data(system, protocol, protocol.n_test, protocol.seed + 1000)
-    train_data, val_data = data.split(0.1, protocol.seed)
+    test_data = make_pixel_data(system, protocol, protocol.n_test, protocol.seed + TEST_SEED_OFFSET)
+    train_data, val_data = data.split(VALIDATION_SHARE, protocol.seed)
     train = pixel_windows(train_data.windows(steps, protocol.window_stride))
     val = pixel_windows(val_data.windows(steps, steps))
     test = pixel_windows(test_data.windows(test_steps, test_steps))
-    # The probe and the energy correlation read the seeds of short windows every 4 steps of the test trajectories.
-    probe_test = pixel_windows(test_data.windows(k, 4))
+    # The probe and the energy correlation read the seeds of short windows every few steps of the test trajectories.
+    probe_test = pixel_windows(test_data.windows(k, PROBE_STRIDE))
     probe_train_y = probe_targets(train_data, steps, protocol.window_stride, k)
-    probe_test_y = probe_targets(test_data, k, 4, k)
+    probe_test_y = probe_targets(test_data, k, PROBE_STRIDE, k)
     q, q_dot = spec.obs_to_generalized(probe_test_y[:, : spec.obs_dim])
     energy = system_energy(system, q, q_dot)
-    n_positions = spec.n_positions
     target = test.observations[:, k:]
     rows, per_step, predictions = [], {}, {}
 
@@ -217,9 +197,7 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
                 pixel_mse=mse,
                 ci95=ci,
                 n_windows=len(test),
-                probe_r2_positions=float(r2[:n_positions].mean()),
-                probe_r2_velocities=float(r2[n_positions : spec.obs_dim].mean()),
-                probe_r2_position_rates=float(r2[spec.obs_dim :].mean()),
+                **probe_scores(system, r2),
                 energy_rho=rho,
                 best_step=result.best_step,
                 steps=result.steps,

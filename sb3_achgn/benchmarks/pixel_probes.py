@@ -1,0 +1,104 @@
+"""The pixel benchmark's data and its linear probe of the true state, with the probe's ceiling.
+
+The pixel benchmark (:mod:`sb3_achgn.benchmarks.pixels`) asks how well a ridge regression reads the true state from
+a model's latent. Some of that state no latent can show linearly: a pendulum's angular velocity, where the latent
+embeds the angle on a circle. :func:`true_state_probe` fits the same probe to the true positions and their rates of
+change, the best latent a model of the frames could learn, and so gives each target's ceiling (docs/world_models.md,
+"From pixels").
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sb3_achgn.data import TrajectoryDataset, generate_trajectories, sample_initial_states
+from sb3_achgn.envs import get_physics_spec
+
+PROBE_STRIDE = 4
+"""Steps between the test windows the probe reads."""
+VALIDATION_SHARE = 0.1
+"""The share of the training trajectories held out for validation (the probe fits on the rest)."""
+TEST_SEED_OFFSET = 1000
+"""The test trajectories' seed is the run's seed plus this (the training trajectories use the seed itself)."""
+
+
+def benchmark_trajectories(
+    system: str,
+    n: int,
+    length: int,
+    seed: int,
+    cart_range: float,
+    render: int | None = None,
+    render_extent: float | None = None,
+) -> TrajectoryDataset:
+    """``n`` trajectories of the pixel benchmark from whole-range initial states (cart positions within
+    ``cart_range``), rendered to ``render`` x ``render`` frames where given; the states do not depend on it."""
+    initial = sample_initial_states(system, n, seed, cart_range=cart_range)
+    return generate_trajectories(
+        system, n, length, seed=seed, initial_states=initial, render=render, render_extent=render_extent
+    )
+
+
+def probe_targets(dataset: TrajectoryDataset, steps: int, stride: int, k: int) -> np.ndarray:
+    """What the probe predicts at the k-th frame of each window: ``(W, obs_dim + n_positions)``.
+
+    The observation vector (positions: x, cos and sin of each angle; then the velocities), and the rate of change of
+    the positions over the last seed step (``(x_k - x_{k-1}) / dt``). The velocities proper are no linear function
+    of a latent that embeds an angle on a circle: q' = d/dt (cos q, sin q) = q_dot (-sin q, cos q) is bilinear in
+    the angle and q_dot, while the rates are what a latent state (q, p) with p linear in the motion shows.
+    """
+    observations = dataset.windows(steps, stride).observations
+    n_positions = get_physics_spec(dataset.system).n_positions
+    rates = (observations[:, k - 1, :n_positions] - observations[:, k - 2, :n_positions]) / dataset.dt
+    return np.concatenate([observations[:, k - 1], rates], -1)
+
+
+def ridge_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray) -> np.ndarray:
+    """R^2 per target ``(obs_dim,)`` on the test set of a ridge regression (alpha 1e-3, standardized inputs)."""
+    mean, std = train_x.mean(0), train_x.std(0) + 1e-8
+    design = np.c_[(train_x - mean) / std, np.ones(len(train_x))]
+    penalty = 1e-3 * len(train_x) * np.eye(design.shape[1])
+    penalty[-1, -1] = 0.0  # the intercept is not shrunk
+    weights = np.linalg.solve(design.T @ design + penalty, design.T @ train_y)
+    predicted = np.c_[(test_x - mean) / std, np.ones(len(test_x))] @ weights
+    residual = ((test_y - predicted) ** 2).sum(0)
+    total = ((test_y - test_y.mean(0)) ** 2).sum(0)
+    return 1.0 - residual / np.maximum(total, 1e-12)
+
+
+def probe_scores(system: str, r2: np.ndarray) -> dict[str, float]:
+    """The probe's R^2 per target (:func:`probe_targets`' columns) -> its means over the positions, the velocities
+    and the positions' rates (the benchmark's ``probe_r2_*`` columns)."""
+    spec = get_physics_spec(system)
+    return dict(
+        probe_r2_positions=float(r2[: spec.n_positions].mean()),
+        probe_r2_velocities=float(r2[spec.n_positions : spec.obs_dim].mean()),
+        probe_r2_position_rates=float(r2[spec.obs_dim :].mean()),
+    )
+
+
+def state_features(system: str, targets: np.ndarray) -> np.ndarray:
+    """The best latent a model of frames could learn, from :func:`probe_targets`' rows: the positions and their
+    rates, all a short sequence of frames shows (the velocities themselves are left out)."""
+    spec = get_physics_spec(system)
+    return np.concatenate([targets[:, : spec.n_positions], targets[:, spec.obs_dim :]], -1)
+
+
+def true_state_probe(system: str, protocol: dict[str, Any]) -> dict[str, float]:
+    """The probe fitted to :func:`state_features` instead of a latent, on the states a pixel benchmark run with
+    ``protocol`` (its fields as saved in the run's report) trains and tests on: each target's ceiling.
+
+    Positions and rates score 1 by construction; the velocities score what a linear map of positions and rates can
+    reach, which on the pendulum is close to 0 (see :func:`probe_targets`).
+    """
+    k, seed = int(protocol["n_encoder_frames"]), int(protocol["seed"])
+    length, cart_range = int(protocol["length"]), float(protocol["cart_range"])
+    train = benchmark_trajectories(system, int(protocol["n_train"]), length, seed, cart_range)
+    test = benchmark_trajectories(system, int(protocol["n_test"]), length, seed + TEST_SEED_OFFSET, cart_range)
+    train, _ = train.split(VALIDATION_SHARE, seed)
+    train_y = probe_targets(train, int(protocol["window_steps"]), int(protocol["window_stride"]), k)
+    test_y = probe_targets(test, k, PROBE_STRIDE, k)
+    r2 = ridge_probe(state_features(system, train_y), train_y, state_features(system, test_y), test_y)
+    return probe_scores(system, r2)
