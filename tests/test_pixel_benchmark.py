@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sb3_achgn.benchmarks import pixels
+from sb3_achgn.benchmarks import pixel_reprobe, pixels
 from sb3_achgn.benchmarks.pixel_speed import bench_pixels, pixel_markdown
 from sb3_achgn.world_models import load_world_model
 from sb3_achgn.world_models.pixels import frames_to_observations
@@ -44,6 +44,32 @@ def test_outputs_and_the_static_row(runs) -> None:
     # H exists for the Hamiltonian model only
     assert np.isfinite(table.loc[1, "energy_rho"]) and np.isnan(table.loc[2, "energy_rho"])
     assert len(pd.read_csv(output / "per_step.csv")) == 3 * pixels.PREDICTED_STEPS
+
+
+def test_reprobing_a_runs_saved_models_reproduces_its_probe(runs, tmp_path) -> None:
+    """The probe refitted on the saved models and the rebuilt frames matches the run's columns to 1e-6; a missing
+    model is listed and skipped, and a folder that holds no run is refused."""
+    run, _ = runs
+    report = pixel_reprobe.main([str(run), "--output", str(tmp_path / "out")])
+    table = pd.DataFrame(report["rows"]).set_index("model")
+    stored = pd.read_csv(run / "results.csv").set_index("model")
+    assert list(table.index) == ["pixel_achgn", "pixel_dnn"] and table["matches_run"].all()
+    (means,) = [row for row in report["means"] if row["model"] == "pixel_dnn"]
+    assert means["seeds"] == "0" and means["probe_r2_positions"] == pytest.approx(
+        table.loc["pixel_dnn", "probe_r2_positions"]
+    )
+    for column in pixels.PROBE_COLUMNS:
+        np.testing.assert_allclose(table[column], stored.loc[table.index, column], atol=1e-6)
+    copy = tmp_path / "copy"
+    (copy / "models").mkdir(parents=True)
+    (copy / "pixels.json").write_bytes((run / "pixels.json").read_bytes())
+    saved = pixels.model_file(run, "pendulum", "pixel_dnn")
+    (copy / "models" / saved.name).write_bytes(saved.read_bytes())
+    report = pixel_reprobe.main([str(copy), "--output", str(tmp_path / "copy_out")])
+    assert [row["model"] for row in report["rows"]] == ["pixel_dnn"]
+    assert report["missing"] == [str(pixels.model_file(copy, "pendulum", "pixel_achgn"))]
+    with pytest.raises(SystemExit, match="holds no pixel benchmark run"):
+        pixel_reprobe.main([str(tmp_path / "copy_out" / "nothing")])
 
 
 def test_the_same_seed_gives_the_same_numbers(runs) -> None:

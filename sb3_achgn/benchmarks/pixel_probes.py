@@ -20,6 +20,13 @@ PROBE_STRIDE = 4
 """Steps between the test windows the probe reads."""
 VALIDATION_SHARE = 0.1
 """The share of the training trajectories held out for validation (the probe fits on the rest)."""
+PROBE_COLUMNS = (
+    "probe_r2_positions",
+    "probe_r2_velocities",
+    "probe_r2_position_rates",
+    "probe_r2_velocities_from_rates",
+)
+"""The probe's scores (:func:`probe_scores`), columns of the pixel benchmark's tables."""
 TEST_SEED_OFFSET = 1000
 """The test trajectories' seed is the run's seed plus this (the training trajectories use the seed itself)."""
 
@@ -55,28 +62,54 @@ def probe_targets(dataset: TrajectoryDataset, steps: int, stride: int, k: int) -
     return np.concatenate([observations[:, k - 1], rates], -1)
 
 
-def ridge_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray) -> np.ndarray:
-    """R^2 per target ``(obs_dim,)`` on the test set of a ridge regression (alpha 1e-3, standardized inputs)."""
+def ridge_fit(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray) -> np.ndarray:
+    """The test set's predictions ``(W, targets)`` of a ridge regression (alpha 1e-3, standardized inputs)."""
     mean, std = train_x.mean(0), train_x.std(0) + 1e-8
     design = np.c_[(train_x - mean) / std, np.ones(len(train_x))]
     penalty = 1e-3 * len(train_x) * np.eye(design.shape[1])
     penalty[-1, -1] = 0.0  # the intercept is not shrunk
     weights = np.linalg.solve(design.T @ design + penalty, design.T @ train_y)
-    predicted = np.c_[(test_x - mean) / std, np.ones(len(test_x))] @ weights
-    residual = ((test_y - predicted) ** 2).sum(0)
-    total = ((test_y - test_y.mean(0)) ** 2).sum(0)
+    return np.c_[(test_x - mean) / std, np.ones(len(test_x))] @ weights
+
+
+def r_squared(truth: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """R^2 per column."""
+    residual = ((truth - predicted) ** 2).sum(0)
+    total = ((truth - truth.mean(0)) ** 2).sum(0)
     return 1.0 - residual / np.maximum(total, 1e-12)
 
 
-def probe_scores(system: str, r2: np.ndarray) -> dict[str, float]:
-    """The probe's R^2 per target (:func:`probe_targets`' columns) -> its means over the positions, the velocities
-    and the positions' rates (the benchmark's ``probe_r2_*`` columns)."""
+def ridge_probe(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray) -> np.ndarray:
+    """R^2 per target ``(obs_dim,)`` on the test set of a ridge regression (:func:`ridge_fit`)."""
+    return r_squared(test_y, ridge_fit(train_x, train_y, test_x))
+
+
+def velocities_from_rates(system: str, predicted: np.ndarray) -> np.ndarray:
+    """The generalized velocities ``(W, n)`` that :func:`probe_targets`' rows (true or probed) imply: a cart's is
+    its position's rate; an angle's is ``cos q * d(sin q)/dt - sin q * d(cos q)/dt``, exact where cos and sin and
+    their rates are (up to the one-step difference of the rates)."""
+    spec, obs_dim = get_physics_spec(system), get_physics_spec(system).obs_dim
+    velocities = []
+    for i, kind in enumerate(spec.coordinates):
+        if kind == "slide":
+            velocities.append(predicted[:, obs_dim + spec.obs_index("position", i)])
+            continue
+        cos, sin = (predicted[:, spec.obs_index(entry, i)] for entry in ("cos", "sin"))
+        rate_cos, rate_sin = (predicted[:, obs_dim + spec.obs_index(entry, i)] for entry in ("cos", "sin"))
+        velocities.append(cos * rate_sin - sin * rate_cos)
+    return np.stack(velocities, -1)
+
+
+def probe_scores(system: str, predicted: np.ndarray, targets: np.ndarray) -> dict[str, float]:
+    """The probe's predictions and the true targets (:func:`probe_targets`' columns) -> the benchmark's
+    ``probe_r2_*`` columns: R^2 averaged over the positions, the velocities and the positions' rates, and of the
+    velocities that the probed positions and rates imply (:func:`velocities_from_rates`): the linear reading of
+    the motion mapped to the generalized velocities by the exact identity, not by the probe."""
     spec = get_physics_spec(system)
-    return dict(
-        probe_r2_positions=float(r2[: spec.n_positions].mean()),
-        probe_r2_velocities=float(r2[spec.n_positions : spec.obs_dim].mean()),
-        probe_r2_position_rates=float(r2[spec.obs_dim :].mean()),
-    )
+    r2 = r_squared(targets, predicted)
+    implied = r_squared(targets[:, spec.n_positions : spec.obs_dim], velocities_from_rates(system, predicted))
+    scores = (r2[: spec.n_positions], r2[spec.n_positions : spec.obs_dim], r2[spec.obs_dim :], implied)
+    return {column: float(score.mean()) for column, score in zip(PROBE_COLUMNS, scores, strict=True)}
 
 
 def state_features(system: str, targets: np.ndarray) -> np.ndarray:
@@ -100,5 +133,5 @@ def true_state_probe(system: str, protocol: dict[str, Any]) -> dict[str, float]:
     train, _ = train.split(VALIDATION_SHARE, seed)
     train_y = probe_targets(train, int(protocol["window_steps"]), int(protocol["window_stride"]), k)
     test_y = probe_targets(test, k, PROBE_STRIDE, k)
-    r2 = ridge_probe(state_features(system, train_y), train_y, state_features(system, test_y), test_y)
-    return probe_scores(system, r2)
+    predicted = ridge_fit(state_features(system, train_y), train_y, state_features(system, test_y))
+    return probe_scores(system, predicted, test_y)

@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
-from sb3_achgn.benchmarks.pixel_probes import true_state_probe
+from sb3_achgn.benchmarks.pixel_probes import PROBE_COLUMNS, true_state_probe
 from sb3_achgn.benchmarks.rl_metrics import mean_ci
 from sb3_achgn.utils.figures import subplots
 from sb3_achgn.utils.paths import default_output
@@ -48,7 +48,7 @@ PER_STEP = "per_step.csv"
 PER_STEP_COLUMNS = ("system", "model", "step", "pixel_mse")
 STATIC = "last_frame"
 """The pixel benchmark's row that predicts the last seed frame throughout (no model to compare)."""
-PROBES = ("probe_r2_positions", "probe_r2_velocities", "probe_r2_position_rates", "abs_energy_rho")
+PROBES = (*PROBE_COLUMNS, "abs_energy_rho")
 """The probes' columns of the summary, means over seeds; ``abs_energy_rho`` is the mean of |rho| (H is defined up to
 its sign, which differs from seed to seed, so a mean of the signed rho would cancel)."""
 
@@ -293,14 +293,15 @@ def markdown(
             f"Interval: 95% Student-t over seeds.{split}\n\n" + markdown_table(pairs[columns]) + "\n\n"
         )
     ceiling = ceiling.copy()
-    for column in PROBES[:3]:
+    for column in PROBE_COLUMNS:
         ceiling[column] = ceiling[column].map(lambda value: f"{value:.3f}")
     text += (
         "The probe's ceiling: the same ridge regression fitted to the true positions and their rates over the last "
         "seed step instead of a latent, on each seed's states, the mean over seeds. Positions and rates reach 1 by "
         "construction; the velocities reach what a linear map of positions and rates can, which for an angle "
-        "(its cos and sin among the positions) is a bilinear function of them.\n\n"
-        + markdown_table(ceiling[["system", "seeds", *PROBES[:3]]])
+        "(its cos and sin among the positions) is a bilinear function of them; the velocities they imply "
+        "(velocities_from_rates) reach 1 up to the one-step difference of the rates.\n\n"
+        + markdown_table(ceiling[["system", "seeds", *PROBE_COLUMNS]])
         + "\n\n"
     )
     return text + machine_line(machine) + "\n"

@@ -37,13 +37,14 @@ from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
 from sb3_achgn.benchmarks.pixel_probes import (
+    PROBE_COLUMNS,
     PROBE_STRIDE,
     TEST_SEED_OFFSET,
     VALIDATION_SHARE,
     benchmark_trajectories,
     probe_scores,
     probe_targets,
-    ridge_probe,
+    ridge_fit,
 )
 from sb3_achgn.benchmarks.pixel_seeds import PER_STEP, RUN_REPORT, STATIC, combine
 from sb3_achgn.data import TrajectoryDataset, Windows, system_energy
@@ -117,7 +118,8 @@ def make_pixel_data(system: str, protocol: PixelProtocol, n: int, seed: int) -> 
 
 
 @th.no_grad()
-def _encode(model: Any, windows: Windows) -> np.ndarray:
+def encode_windows(model: Any, windows: Windows) -> np.ndarray:
+    """The latent states ``(W, 2n)`` a pixel model encodes from the seed frames of ``windows``."""
     model.eval()
     return np.concatenate(
         [
@@ -125,6 +127,50 @@ def _encode(model: Any, windows: Windows) -> np.ndarray:
             for start in range(0, len(windows), 256)
         ]
     )
+
+
+@dataclass
+class SystemData:
+    """One system's windows in a run: training, validation and test windows of frames, the windows the probe reads
+    on the test trajectories, and the probe's targets on the training and on those windows."""
+
+    train: Windows
+    val: Windows
+    test: Windows
+    probe_test: Windows
+    probe_train_y: np.ndarray
+    probe_test_y: np.ndarray
+
+
+def system_data(system: str, protocol: PixelProtocol) -> SystemData:
+    """The frames and probe targets of ``system`` that a run with ``protocol`` trains and scores on."""
+    k, steps = protocol.n_encoder_frames, protocol.window_steps
+    test_steps = k - 1 + PREDICTED_STEPS
+    data = make_pixel_data(system, protocol, protocol.n_train, protocol.seed)
+    test_data = make_pixel_data(system, protocol, protocol.n_test, protocol.seed + TEST_SEED_OFFSET)
+    train_data, val_data = data.split(VALIDATION_SHARE, protocol.seed)
+    return SystemData(
+        train=pixel_windows(train_data.windows(steps, protocol.window_stride)),
+        val=pixel_windows(val_data.windows(steps, steps)),
+        test=pixel_windows(test_data.windows(test_steps, test_steps)),
+        # The probe and the energy correlation read the seeds of short windows every few steps of the test data.
+        probe_test=pixel_windows(test_data.windows(k, PROBE_STRIDE)),
+        probe_train_y=probe_targets(train_data, steps, protocol.window_stride, k),
+        probe_test_y=probe_targets(test_data, k, PROBE_STRIDE, k),
+    )
+
+
+def probe_model(system: str, model: Any, data: SystemData) -> tuple[dict[str, float], np.ndarray]:
+    """The probe's scores (:data:`PROBE_COLUMNS`) of a trained model's latent, and its latents of the probe's test
+    windows."""
+    test_latents = encode_windows(model, data.probe_test)
+    probed = ridge_fit(encode_windows(model, data.train), data.probe_train_y, test_latents)
+    return probe_scores(system, probed, data.probe_test_y), test_latents
+
+
+def model_file(output: Path, system: str, entry: str) -> Path:
+    """Where a run in ``output`` saves the model of a ``--models`` entry on ``system``."""
+    return output / "models" / f"{system}_{entry.replace(':', '-')}.pt"
 
 
 def model_and_encoder(entry: str, protocol: PixelProtocol) -> tuple[str, str]:
@@ -139,19 +185,10 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
     th.set_num_threads(1)
     th.set_flush_denormal(True)  # a decoder fitted to dark frames runs 4.7x slower per step on denormal floats
     spec = get_physics_spec(system)
-    k, steps = protocol.n_encoder_frames, protocol.window_steps
-    test_steps = k - 1 + PREDICTED_STEPS
-    data = make_pixel_data(system, protocol, protocol.n_train, protocol.seed)
-    test_data = make_pixel_data(system, protocol, protocol.n_test, protocol.seed + TEST_SEED_OFFSET)
-    train_data, val_data = data.split(VALIDATION_SHARE, protocol.seed)
-    train = pixel_windows(train_data.windows(steps, protocol.window_stride))
-    val = pixel_windows(val_data.windows(steps, steps))
-    test = pixel_windows(test_data.windows(test_steps, test_steps))
-    # The probe and the energy correlation read the seeds of short windows every few steps of the test trajectories.
-    probe_test = pixel_windows(test_data.windows(k, PROBE_STRIDE))
-    probe_train_y = probe_targets(train_data, steps, protocol.window_stride, k)
-    probe_test_y = probe_targets(test_data, k, PROBE_STRIDE, k)
-    q, q_dot = spec.obs_to_generalized(probe_test_y[:, : spec.obs_dim])
+    k = protocol.n_encoder_frames
+    data = system_data(system, protocol)
+    train, val, test = data.train, data.val, data.test
+    q, q_dot = spec.obs_to_generalized(data.probe_test_y[:, : spec.obs_dim])
     energy = system_energy(system, q, q_dot)
     target = test.observations[:, k:]
     rows, per_step, predictions = [], {}, {}
@@ -178,13 +215,13 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
             progress_bar=progress,
         )
         result = trainer.fit(train, val)
-        saved = output / "models" / f"{system}_{entry.replace(':', '-')}.pt"
-        save_world_model(model, saved, metadata={"protocol": asdict(protocol), "encoder": encoder})
+        save_world_model(
+            model, model_file(output, system, entry), metadata={"protocol": asdict(protocol), "encoder": encoder}
+        )
         predicted = predict(model, test, batch_size=64)
         errors = ((predicted[:, k:] - target) ** 2).mean(-1)
         mse, ci = mean_ci95(errors.mean(1))
-        test_latents = _encode(model, probe_test)
-        r2 = ridge_probe(_encode(model, train), probe_train_y, test_latents, probe_test_y)
+        scores, test_latents = probe_model(system, model, data)
         rho = float("nan")
         if model.hamiltonian_net is not None:
             with th.no_grad():
@@ -197,7 +234,7 @@ def run_system(system: str, models: list[str], protocol: PixelProtocol, output: 
                 pixel_mse=mse,
                 ci95=ci,
                 n_windows=len(test),
-                **probe_scores(system, r2),
+                **scores,
                 energy_rho=rho,
                 best_step=result.best_step,
                 steps=result.steps,
@@ -249,13 +286,10 @@ def markdown(table: pd.DataFrame, protocol: PixelProtocol, command: str, machine
     for column in ("pixel_mse", "ci95"):
         shown[column] = shown[column].map(lambda value: f"{value:.5f}")
     shown["pixel MSE (32 steps)"] = shown.pop("pixel_mse") + " ± " + shown.pop("ci95")
-    for column in ("probe_r2_positions", "probe_r2_velocities", "probe_r2_position_rates", "energy_rho"):
+    for column in (*PROBE_COLUMNS, "energy_rho"):
         shown[column] = shown[column].map(lambda value: "" if pd.isna(value) else f"{value:.3f}")
     shown["ms_per_step"] = shown["ms_per_step"].map(lambda value: "" if pd.isna(value) else f"{value:.0f}")
-    columns = [
-        "system", "model", "pixel MSE (32 steps)", "probe_r2_positions", "probe_r2_velocities",
-        "probe_r2_position_rates", "energy_rho", "best_step", "ms_per_step",
-    ]  # fmt: skip
+    columns = ["system", "model", "pixel MSE (32 steps)", *PROBE_COLUMNS, "energy_rho", "best_step", "ms_per_step"]
     shown["best_step"] = shown["best_step"].map(lambda value: "" if pd.isna(value) else f"{int(value)}")
     return (
         "# World models from pixels\n\n"
@@ -267,7 +301,8 @@ def markdown(table: pd.DataFrame, protocol: PixelProtocol, command: str, machine
         f"seed {protocol.seed}. "
         "Probe: R^2 of a ridge regression from the latent to the state observation (positions: cos/sin of the "
         "angles and the cart position; velocities) and to the positions' rates of change over the last seed step, "
-        "fitted on the training windows. rho: Spearman between H and the true energy.\n\n"
+        "fitted on the training windows; velocities_from_rates: the velocities that the probed positions and rates "
+        "imply (an angle's: cos q d(sin q)/dt - sin q d(cos q)/dt). rho: Spearman between H and the true energy.\n\n"
         + markdown_table(shown[columns])
         + "\n\n"
         + machine_line(machine)
