@@ -1,10 +1,11 @@
 """The pixel benchmark's data and its linear probe of the true state, with the probe's ceiling.
 
 The pixel benchmark (:mod:`sb3_achgn.benchmarks.pixels`) asks how well a ridge regression reads the true state from
-a model's latent. Some of that state no latent can show linearly: a pendulum's angular velocity, where the latent
-embeds the angle on a circle. :func:`true_state_probe` fits the same probe to the true positions and their rates of
-change, the best latent a model of the frames could learn, and so gives each target's ceiling (docs/world_models.md,
-"From pixels").
+a model's latent. Some of that state a latent of positions and their rates cannot show linearly: a pendulum's angular
+velocity, where the latent embeds the angle on a circle. :func:`true_state_probe` fits the same probe to the true
+positions and their rates of change and so gives each target's ceiling for such a latent; the column
+``probe_r2_velocities_from_rates`` reads the velocities through the probed positions and rates instead
+(docs/world_models.md, "From pixels").
 """
 
 from __future__ import annotations
@@ -88,7 +89,8 @@ def velocities_from_rates(system: str, predicted: np.ndarray) -> np.ndarray:
     """The generalized velocities ``(W, n)`` that :func:`probe_targets`' rows (true or probed) imply: a cart's is
     its position's rate; an angle's is ``cos q * d(sin q)/dt - sin q * d(cos q)/dt``, exact where cos and sin and
     their rates are (up to the one-step difference of the rates)."""
-    spec, obs_dim = get_physics_spec(system), get_physics_spec(system).obs_dim
+    spec = get_physics_spec(system)
+    obs_dim = spec.obs_dim
     velocities = []
     for i, kind in enumerate(spec.coordinates):
         if kind == "slide":

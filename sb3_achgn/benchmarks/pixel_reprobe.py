@@ -121,6 +121,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "machine": machine,
     }
     publish(output, "reprobe", report, markdown(table, missing, command, machine))
+    differ = table.loc[~table["matches_run"], ["run", "model"]]
+    if len(differ):
+        listed = ", ".join(f"{row.model} in {row.run}" for row in differ.itertuples())
+        print(f"{PROG}: the recomputed probe differs from the run's for {listed}: not the run's model or code")
     return report
 
 
