@@ -63,6 +63,14 @@ def probe_targets(dataset: TrajectoryDataset, steps: int, stride: int, k: int) -
     return np.concatenate([observations[:, k - 1], rates], -1)
 
 
+def probe_target_sets(
+    train: TrajectoryDataset, test: TrajectoryDataset, window_steps: int, window_stride: int, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The probe's targets (:func:`probe_targets`) on the training windows, and on the short test windows it
+    reads every :data:`PROBE_STRIDE` steps."""
+    return probe_targets(train, window_steps, window_stride, k), probe_targets(test, k, PROBE_STRIDE, k)
+
+
 def ridge_fit(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray) -> np.ndarray:
     """The test set's predictions ``(W, targets)`` of a ridge regression (alpha 1e-3, standardized inputs)."""
     mean, std = train_x.mean(0), train_x.std(0) + 1e-8
@@ -133,7 +141,6 @@ def true_state_probe(system: str, protocol: dict[str, Any]) -> dict[str, float]:
     train = benchmark_trajectories(system, int(protocol["n_train"]), length, seed, cart_range)
     test = benchmark_trajectories(system, int(protocol["n_test"]), length, seed + TEST_SEED_OFFSET, cart_range)
     train, _ = train.split(VALIDATION_SHARE, seed)
-    train_y = probe_targets(train, int(protocol["window_steps"]), int(protocol["window_stride"]), k)
-    test_y = probe_targets(test, k, PROBE_STRIDE, k)
+    train_y, test_y = probe_target_sets(train, test, int(protocol["window_steps"]), int(protocol["window_stride"]), k)
     predicted = ridge_fit(state_features(system, train_y), train_y, state_features(system, test_y))
     return probe_scores(system, predicted, test_y)

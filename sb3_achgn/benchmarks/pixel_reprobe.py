@@ -18,12 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import torch as th
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
 from sb3_achgn.benchmarks.pixel_probes import PROBE_COLUMNS
 from sb3_achgn.benchmarks.pixel_seeds import REPORT, STATIC
-from sb3_achgn.benchmarks.pixels import PixelProtocol, model_file, probe_model, system_data
+from sb3_achgn.benchmarks.pixels import PixelProtocol, model_file, probe_model, system_data, torch_settings
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import load_world_model
@@ -45,8 +44,7 @@ def reprobe_run(folder: Path) -> tuple[list[dict[str, Any]], list[str]]:
     report = json.loads(path.read_text())
     protocol = PixelProtocol(**report["protocol"])
     rows, missing = [], []
-    th.set_num_threads(1)
-    th.set_flush_denormal(True)
+    torch_settings()
     for system, runs in pd.DataFrame(report["rows"]).groupby("system", sort=False):
         data = None
         for run_row in runs[runs["model"] != STATIC].to_dict("records"):

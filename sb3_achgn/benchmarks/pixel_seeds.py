@@ -14,7 +14,7 @@ reports, per system and model:
 - the **probe's ceiling**: the same linear probe fitted to the true positions and their rates instead of a latent,
   on each seed's states (:func:`~sb3_achgn.benchmarks.pixel_probes.true_state_probe`), the mean over seeds. A
   latent that embeds an angle on a circle shows its velocity only bilinearly, so on the pendulum the velocity's
-  ceiling is near 0 and no model's velocity probe says much there.
+  ceiling is near 0; the velocities implied by the probed positions and rates reach 1.
 
 Each seed draws its own training and test trajectories, so the comparison within a seed is paired (same frames)
 and the one across seeds is not. Outputs in ``--output``: ``seeds.csv``, ``paired.csv``, ``ceiling.csv``, ``seeds.md`` /

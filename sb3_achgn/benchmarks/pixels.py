@@ -43,7 +43,7 @@ from sb3_achgn.benchmarks.pixel_probes import (
     VALIDATION_SHARE,
     benchmark_trajectories,
     probe_scores,
-    probe_targets,
+    probe_target_sets,
     ridge_fit,
 )
 from sb3_achgn.benchmarks.pixel_seeds import PER_STEP, RUN_REPORT, STATIC, combine
@@ -117,6 +117,13 @@ def make_pixel_data(system: str, protocol: PixelProtocol, n: int, seed: int) -> 
     )
 
 
+def torch_settings() -> None:
+    """One torch thread, and denormal floats flushed: a decoder fitted to dark frames runs 4.7x slower per step on
+    them on a CPU."""
+    th.set_num_threads(1)
+    th.set_flush_denormal(True)
+
+
 @th.no_grad()
 def encode_windows(model: Any, windows: Windows) -> np.ndarray:
     """The latent states ``(W, 2n)`` a pixel model encodes from the seed frames of ``windows``."""
@@ -149,14 +156,15 @@ def system_data(system: str, protocol: PixelProtocol) -> SystemData:
     data = make_pixel_data(system, protocol, protocol.n_train, protocol.seed)
     test_data = make_pixel_data(system, protocol, protocol.n_test, protocol.seed + TEST_SEED_OFFSET)
     train_data, val_data = data.split(VALIDATION_SHARE, protocol.seed)
+    probe_train_y, probe_test_y = probe_target_sets(train_data, test_data, steps, protocol.window_stride, k)
     return SystemData(
         train=pixel_windows(train_data.windows(steps, protocol.window_stride)),
         val=pixel_windows(val_data.windows(steps, steps)),
         test=pixel_windows(test_data.windows(test_steps, test_steps)),
         # The probe and the energy correlation read the seeds of short windows every few steps of the test data.
         probe_test=pixel_windows(test_data.windows(k, PROBE_STRIDE)),
-        probe_train_y=probe_targets(train_data, steps, protocol.window_stride, k),
-        probe_test_y=probe_targets(test_data, k, PROBE_STRIDE, k),
+        probe_train_y=probe_train_y,
+        probe_test_y=probe_test_y,
     )
 
 
@@ -182,8 +190,7 @@ def model_and_encoder(entry: str, protocol: PixelProtocol) -> tuple[str, str]:
 
 def run_system(system: str, models: list[str], protocol: PixelProtocol, output: Path, progress: bool) -> dict:
     """Train and score every model on one system; returns rows, per-step errors and the frames for the figure."""
-    th.set_num_threads(1)
-    th.set_flush_denormal(True)  # a decoder fitted to dark frames runs 4.7x slower per step on denormal floats
+    torch_settings()
     spec = get_physics_spec(system)
     k = protocol.n_encoder_frames
     data = system_data(system, protocol)
