@@ -6,6 +6,7 @@ import torch as th
 
 from sb3_achgn.data import Windows
 from sb3_achgn.world_models import (
+    WORLD_MODELS,
     CheckpointMismatchError,
     WorldModelEnsemble,
     WorldModelTrainer,
@@ -19,7 +20,7 @@ from sb3_achgn.world_models import (
 def small_kwargs(name: str) -> dict:
     if name.startswith("dnn"):
         return {"hidden_sizes": (32, 32)}
-    if name == "lnn":
+    if name in ("lnn", "achgn_coords"):
         return {}
     return {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 4}
 
@@ -241,3 +242,22 @@ def test_the_accuracy_benchmark_reports_the_elites_mean_against_one_model():
     assert "Goal: the elites' held-out MAE no worse than a single model's" in markdown
     assert f"{mae['single']:.4f} ± " in markdown
     assert ("dnn_residual: held" in markdown) == (mae["ensemble"] <= mae["single"])
+
+
+@pytest.mark.parametrize("name", list(WORLD_MODELS))
+def test_every_registered_model_refits_and_imagines_inside_a_vectorised_ensemble(name, windows):
+    """The ensembles run their members under torch.func.vmap: a model whose H's gradient calls autograd there (the
+    mechanical AC-HGN once did) fails at the first refit. Every name must refit and roll out as an ensemble."""
+    model = ensemble(name, size=3, elites=2)
+    before = [p.detach().clone() for p in model.parameters()]
+    result = WorldModelTrainer(model, gradient_steps=4, batch_size=8, eval_every=2, progress_bar=False).refit(windows)
+    assert result.steps == 4 and np.isfinite(result.best_val_mae)
+    assert all(not th.equal(a, b) for a, b in zip(before, model.parameters(), strict=True) if a.requires_grad)
+    obs, act = tensors(windows, 5)
+    model.eval()
+    with th.no_grad():  # imagination: encode, step and decode with the elites, as the agents do
+        latent = model.encode(obs[:, :1])
+        next_latent = model.step(latent, act[:, 0])
+        decoded = model.decode_members(next_latent, model.member_decoding_offset(obs[:, 0], latent))
+        rollout = model.rollout(obs[:, 0], act)
+    assert decoded.shape == (3, 5, 5) and th.isfinite(decoded).all() and th.isfinite(rollout).all()

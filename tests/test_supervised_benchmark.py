@@ -16,6 +16,7 @@ from sb3_achgn.utils.cli import preset_cli
 from sb3_achgn.world_models import (
     PAPER_MODELS,
     REGULARIZED_MODELS,
+    EvalResult,
     TrainerConfig,
     UnknownWorldModelError,
     evaluate,
@@ -302,3 +303,17 @@ def test_an_unknown_initial_state_distribution_is_refused_with_the_choices(capsy
     assert exit_info.value.code != 0
     message = " ".join(capsys.readouterr().err.split())
     assert "upright" in message and "paper" in message and "whole_range" in message
+
+
+def test_a_report_whose_every_test_mae_is_infinite_is_still_written(tmp_path, monkeypatch):
+    """Rollouts that blew up on every test window: the tables say inf, and the log-scaled bar chart (which has no
+    positive value to draw) is still drawn, marking the missing bars, rather than crashing the report."""
+
+    def blown_up(model, windows, *args, **kwargs):
+        return EvalResult(mae=float("inf"), ci95=float("inf"), per_step=np.full(32, np.inf), n_windows=len(windows))
+
+    monkeypatch.setattr(protocol, "evaluate", blown_up)
+    report = run(tmp_path, ["pendulum"], ["dnn_residual"])  # no paper number either: nothing positive to draw
+    assert [row["mae"] for row in report["rows"]] == [float("inf")]
+    assert "inf ± inf" in (tmp_path / "table.md").read_text()
+    assert (tmp_path / "supervised_mae.png").stat().st_size > 0 and (tmp_path / "error_per_step.png").stat().st_size > 0

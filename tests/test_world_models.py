@@ -32,7 +32,7 @@ SMALL = {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 
 def small_kwargs(name: str) -> dict:
     if name.startswith("dnn"):
         return {"hidden_sizes": (32, 32)}
-    if name == "lnn":
+    if name in ("lnn", "achgn_coords"):
         return {}
     return dict(SMALL)
 

@@ -37,21 +37,31 @@ def supervised_bar_chart(
     width = 0.8 / len(models)
     figure, axis = subplots(figsize=(max(6.0, 1.1 * len(groups) * max(1, len(models)) / 3), 4.2))
     colours = colormaps.get_cmap("tab10")
+    drawn = False
     for i, model in enumerate(models):
         entries = [by_key[system, model] for system in systems] + [overall[model]]
         x = np.arange(len(groups)) + (i - (len(models) - 1) / 2) * width
         mae = _positive([entry["mae"] for entry in entries])
+        # A non-finite MAE (a rollout that blew up) has no bar: say so where the bar would stand.
+        for position, entry in zip(x, entries, strict=True):
+            if entry["mae"] is not None and not np.isfinite(entry["mae"]):
+                axis.text(position, 0.02, "inf", transform=axis.get_xaxis_transform(), ha="center", fontsize=7)
+        if np.isnan(mae).all():
+            continue  # nothing of this model's to draw on a log axis
+        drawn = True
         ci = np.nan_to_num(_positive([entry["ci95"] for entry in entries]))
         # A log axis cannot draw a bar below zero: clip the lower error bar just above it.
         lower = np.minimum(ci, 0.999 * np.nan_to_num(mae))
         axis.bar(x, mae, width, yerr=[lower, ci], capsize=2, color=colours(i % 10), label=labels[model])
         paper = _positive([entry["paper_mae"] for entry in entries])
         axis.scatter(x, paper, marker="_", s=120, color="black", zorder=3, label="paper" if i == 0 else None)
-    axis.set_yscale("log")
+    if drawn:  # a log axis with no positive value to draw raises ("Data cannot be log-scaled")
+        axis.set_yscale("log")
     axis.set_xticks(np.arange(len(groups)), groups)
     axis.set_ylabel("test MAE (32-step open loop)")
     axis.set_title("Supervised world models: ours (bars, 95% CI) and the paper's Table 2 (black ticks)")
-    axis.legend(fontsize=8, ncols=min(len(models) + 1, 4))
+    if axis.get_legend_handles_labels()[0]:
+        axis.legend(fontsize=8, ncols=min(len(models) + 1, 4))
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     return path

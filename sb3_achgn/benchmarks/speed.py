@@ -5,6 +5,10 @@ and an Adam step) of AC-HGN with the hand-written Hamiltonian gradient, against 
 the autograd reference (``autograd.grad(create_graph=True)``), and optionally the hand-written one under
 ``torch.compile`` (checked to agree with eager first); alternating in one process, medians over repeats.
 
+Section ``forms`` (``form_speed``): milliseconds per gradient step of the Hamiltonian models' forms (the mechanical
+AC-HGN as registered and as it was, AC-HGN in coordinates, the LNN, the residual MLP) against the paper-form AC-HGN,
+alternating rounds in one process.
+
 Section ``ensemble``: wall-clock per gradient step of a :class:`WorldModelEnsemble` of 7 members (each its own batch)
 against one member with the same batch, against 7 separate members stepped one after another, and against one member
 on all 7 batches at once (the same arithmetic, dense), for AC-HGN and ``dnn_residual``; alternating rounds in one
@@ -46,6 +50,7 @@ from tqdm.auto import tqdm
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, write_report
 from sb3_achgn.benchmarks.dreamer_speed import bench_dreamer_step_cost, dreamer_markdown
 from sb3_achgn.benchmarks.dyna_speed import bench_refit_cost, bench_step_cost, dyna_markdown
+from sb3_achgn.benchmarks.form_speed import FORM_VARIANTS, bench_forms, forms_markdown
 from sb3_achgn.benchmarks.pixel_speed import bench_pixels, pixel_markdown
 from sb3_achgn.benchmarks.world_model_speed import (
     bench_ensemble,
@@ -62,7 +67,7 @@ from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 from sb3_achgn.utils.tables import markdown_table
 
-SECTIONS = ("world_model", "ensemble", "dyna", "dreamer", "data", "pixels")
+SECTIONS = ("world_model", "forms", "ensemble", "dyna", "dreamer", "data", "pixels")
 """The report's sections, in order; ``--only`` picks one."""
 
 
@@ -190,6 +195,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--compile", action="store_true", help="also time the hand-written gradient under torch.compile"
     )
+    parser.add_argument(
+        "--form-variants",
+        default=";".join(FORM_VARIANTS),
+        help="forms section: world models, name or name[key=value,...], separated by ';' (the first is the reference)",
+    )
+    parser.add_argument("--form-system", default="acrobot", help="forms section: the system's sizes")
+    parser.add_argument("--form-batch", type=int, default=64, help="forms section: windows per batch")
+    parser.add_argument("--form-unroll", type=int, default=16, help="forms section: steps per window")
+    parser.add_argument("--form-iterations", type=int, default=10, help="forms section: steps per timed round")
     parser.add_argument("--ens-members", default="achgn,dnn_residual", help="ensemble section: member models")
     parser.add_argument("--ens-system", default="pendulum", help="ensemble section: the system's sizes")
     parser.add_argument("--ens-size", type=int, default=7, help="ensemble section: members")
@@ -260,6 +274,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             args.wm_system, args.wm_width, args.wm_batch, args.wm_unroll, args.wm_iterations, args.repeats, args.compile
         )
         sections.append(world_model_markdown(report["world_model"]))
+    if args.only in ("all", "forms"):
+        report["forms"] = bench_forms(
+            args.form_system, tuple(v.strip() for v in args.form_variants.split(";") if v.strip()), args.form_batch,
+            args.form_unroll, args.form_iterations, args.repeats,
+        )  # fmt: skip
+        sections.append(forms_markdown(report["forms"]))
     if args.only in ("all", "ensemble"):
         report["ensemble"] = bench_ensemble(
             tuple(args.ens_members.split(",")), args.ens_system, args.ens_size, args.ens_batch, args.ens_unroll,
@@ -330,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     markdown = "\n".join(sections)
     json_path, _ = write_report(args.output or default_output("speed"), "speed", report, markdown)
     console = Console()
-    console.print(markdown)
+    console.print(markdown, markup=False)  # model keywords in brackets are not rich markup
     console.print(f"Written to [bold]{json_path.parent}[/bold]")
     return report
 

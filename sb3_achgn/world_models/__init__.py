@@ -6,14 +6,26 @@ as one vectorised model (MBPO's bootstrapped ensemble with elites); :func:`evalu
 :func:`save_world_model` / :func:`load_world_model`.
 """
 
-from sb3_achgn.world_models import dnn, hgn, lnn  # noqa: F401  (register the models)
+from sb3_achgn.world_models import dnn, hgn, lnn  # noqa: F401  (register the models; achgn_coords below)
 from sb3_achgn.world_models.base import WorldModel
+from sb3_achgn.world_models.coordinate_hgn import CoordinateHamiltonianNetwork
 from sb3_achgn.world_models.ensemble import WorldModelEnsemble
 from sb3_achgn.world_models.evaluation import EvalResult, evaluate, predict
 from sb3_achgn.world_models.geco import GECO
-from sb3_achgn.world_models.hamiltonian import ACTIVATIONS, HamiltonianMLP, autograd_input_gradient
+from sb3_achgn.world_models.hamiltonian import (
+    ACTIVATIONS,
+    HamiltonianMLP,
+    MechanicalHamiltonian,
+    autograd_input_gradient,
+)
 from sb3_achgn.world_models.hgn import HamiltonianGenerativeNetwork
-from sb3_achgn.world_models.integrators import INTEGRATORS, euler_step, leapfrog_step
+from sb3_achgn.world_models.integrators import (
+    INTEGRATORS,
+    euler_step,
+    leapfrog_step,
+    midpoint_step,
+    stormer_verlet_step,
+)
 from sb3_achgn.world_models.persistence import CheckpointMismatchError, load_world_model, save_world_model
 from sb3_achgn.world_models.registry import (
     WORLD_MODELS,
@@ -43,9 +55,11 @@ __all__ = [
     "REGULARIZED_MODELS",
     "WORLD_MODELS",
     "CheckpointMismatchError",
+    "CoordinateHamiltonianNetwork",
     "EvalResult",
     "HamiltonianGenerativeNetwork",
     "HamiltonianMLP",
+    "MechanicalHamiltonian",
     "RefitResult",
     "TrainResult",
     "TrainerConfig",
@@ -64,6 +78,8 @@ __all__ = [
     "leapfrog_step",
     "load_world_model",
     "make_world_model",
+    "midpoint_step",
     "predict",
     "save_world_model",
+    "stormer_verlet_step",
 ]

@@ -105,17 +105,26 @@ class HamiltonianMLP(nn.Module):
 
 
 class MechanicalHamiltonian(nn.Module):
-    """H(q, p) = |A(q) p|^2 / 2 + V(q): a kinetic energy quadratic and positive semi-definite in the momenta
-    (mass matrix M(q)^-1 = A(q)^T A(q)) plus a potential, the form of every mechanical system's energy.
+    """H(q, p) = |A(q) p|^2 / 2 + epsilon |p|^2 / 2 + V(q): a kinetic energy quadratic and positive semi-definite in
+    the momenta (inverse mass matrix M(q)^-1 = A(q)^T A(q) + epsilon I) plus a potential, the form of every
+    mechanical system's energy.
 
     Even in p (H(q, -p) = H(q, p)) and convex in p by construction. A(q) ``(n, n)`` is an MLP's output, V(q) a
-    :class:`HamiltonianMLP`; extra trailing inputs (INP-HGN's action) enter both beside q. dH/dx comes from
-    autograd (:func:`autograd_input_gradient`), differentiable for training.
+    :class:`HamiltonianMLP`; extra trailing inputs (INP-HGN's action) enter both beside q. dH/dx is written out by
+    hand like :class:`HamiltonianMLP`'s, differentiable for training and free of ``torch.autograd.grad`` (so it
+    runs under ``torch.func.vmap``, as the ensembles do):
+
+    dH/dp = A^T (A p) + epsilon p;  dH/dq = dV/dq + the MLP's backward pass of A with the cotangent (A p) p^T.
 
     :param latent_dim: n, the size of q and of p.
     :param extra_dim: trailing inputs beside (q, p) (0, or INP-HGN's act_dim).
     :param hidden_sizes: widths of both networks.
     :param activation: one of :data:`ACTIVATIONS`.
+    :param metric_bound: None (A unbounded, the original form) or b > 0: A = b tanh(MLP(q)) entrywise, so the
+        inverse mass matrix's entries are bounded by n b^2 + epsilon whatever q the rollout visits.
+    :param metric_floor: epsilon >= 0, added to M(q)^-1 so that it is positive definite by construction.
+    :param shared_trunk: A(q) and V(q) read one hidden network (two linear heads) instead of one network each:
+        one forward and one backward pass per gradient instead of two, at the same widths.
     """
 
     def __init__(
@@ -124,33 +133,90 @@ class MechanicalHamiltonian(nn.Module):
         extra_dim: int = 0,
         hidden_sizes: tuple[int, ...] = (128, 128),
         activation: str = "softplus",
+        metric_bound: float | None = None,
+        metric_floor: float = 0.0,
+        shared_trunk: bool = False,
     ) -> None:
         super().__init__()
-        self.latent_dim = latent_dim
-        self.potential = HamiltonianMLP(latent_dim + extra_dim, hidden_sizes, activation)
-        self._act = ACTIVATIONS[activation][0]
+        if metric_bound is not None and not metric_bound > 0:
+            raise ValueError(f"metric_bound must be None or > 0, got {metric_bound!r}")
+        if not metric_floor >= 0:
+            raise ValueError(f"metric_floor must be >= 0, got {metric_floor!r}")
+        self.latent_dim, self.metric_bound, self.metric_floor = latent_dim, metric_bound, metric_floor
+        # V(q): a head on the factor's hidden layers, or a network of its own
+        self.potential: HamiltonianMLP | None = None
+        self.potential_out: nn.Linear | None = None
+        if shared_trunk:
+            self.potential_out = nn.Linear(hidden_sizes[-1], 1, bias=False)  # no bias, as HamiltonianMLP's
+        else:
+            self.potential = HamiltonianMLP(latent_dim + extra_dim, hidden_sizes, activation)
+        self._act, self._act_derivative = ACTIVATIONS[activation]
         sizes = (latent_dim + extra_dim, *hidden_sizes)
         self.factor_hidden = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(sizes))
         self.factor_out = nn.Linear(sizes[-1], latent_dim * latent_dim)
 
+    def _factor_pre_activations(self, configuration: th.Tensor) -> list[th.Tensor]:
+        """z_l of the factor network's hidden layers, each ``(..., width_l)``."""
+        pre_activations = [self.factor_hidden[0](configuration)]
+        for layer in self.factor_hidden[1:]:
+            pre_activations.append(layer(self._act(pre_activations[-1])))
+        return pre_activations
+
+    def _factor_from_raw(self, raw: th.Tensor) -> th.Tensor:
+        # (..., n * n) -> (..., n, n)
+        bounded = raw if self.metric_bound is None else self.metric_bound * th.tanh(raw)
+        return bounded.unflatten(-1, (self.latent_dim, self.latent_dim))
+
     def factor(self, configuration: th.Tensor) -> th.Tensor:
         """A(q) ``(..., n, n)`` at ``(..., n [+ extra])``."""
-        h = configuration
-        for layer in self.factor_hidden:
-            h = self._act(layer(h))
-        return self.factor_out(h).unflatten(-1, (self.latent_dim, self.latent_dim))
+        return self._factor_from_raw(self.factor_out(self._act(self._factor_pre_activations(configuration)[-1])))
+
+    def _potential(self, configuration: th.Tensor, pre_activations: list[th.Tensor]) -> th.Tensor:
+        if self.potential is not None:
+            return self.potential(configuration)
+        return self.potential_out(self._act(pre_activations[-1])).squeeze(-1)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """H(x): ``(..., 2n [+ extra]) -> (...)``."""
         n = self.latent_dim
         q, p, extra = x[..., :n], x[..., n : 2 * n], x[..., 2 * n :]
         configuration = th.cat([q, extra], -1)
-        velocity = (self.factor(configuration) @ p[..., None]).squeeze(-1)  # A(q) p: (..., n)
-        return 0.5 * (velocity**2).sum(-1) + self.potential(configuration)
+        pre_activations = self._factor_pre_activations(configuration)
+        factor = self._factor_from_raw(self.factor_out(self._act(pre_activations[-1])))
+        velocity = (factor @ p[..., None]).squeeze(-1)  # A(q) p: (..., n)
+        kinetic = 0.5 * (velocity**2).sum(-1) + 0.5 * self.metric_floor * (p**2).sum(-1)
+        return kinetic + self._potential(configuration, pre_activations)
 
     def gradient(self, x: th.Tensor) -> th.Tensor:
-        """dH/dx ``(..., 2n [+ extra])``."""
-        return autograd_input_gradient(self, x)
+        """dH/dx ``(..., 2n [+ extra])`` in closed form (see the class docstring)."""
+        n = self.latent_dim
+        q, p, extra = x[..., :n], x[..., n : 2 * n], x[..., 2 * n :]
+        dh_dconfiguration, dh_dp = self.configuration_gradient(th.cat([q, extra], -1), p)
+        return th.cat([dh_dconfiguration[..., :n], dh_dp, dh_dconfiguration[..., n:]], -1)
+
+    def configuration_gradient(self, configuration: th.Tensor, p: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """dH/d(configuration) ``(..., n + extra)`` and dH/dp ``(..., n)`` at the networks' input ``(..., n + extra)``
+        and the momenta ``(..., n)``: for a model whose networks read features of q (cos and sin of angles) rather
+        than q, which applies the features' chain rule itself."""
+        pre_activations = self._factor_pre_activations(configuration)
+        raw = self.factor_out(self._act(pre_activations[-1]))
+        factor = self._factor_from_raw(raw)
+        velocity = (factor @ p[..., None]).squeeze(-1)  # A p: (..., n)
+        # dT/dp = A^T (A p) + epsilon p: (..., n, n)^T @ (..., n, 1) -> (..., n)
+        dh_dp = (factor.transpose(-1, -2) @ velocity[..., None]).squeeze(-1) + self.metric_floor * p
+        # dT/dA_ij = (A p)_i p_j: (..., n, 1) * (..., 1, n) -> (..., n, n) -> (..., n * n)
+        cotangent = (velocity[..., :, None] * p[..., None, :]).flatten(-2)
+        if self.metric_bound is not None:  # A = b tanh(raw): dA/draw = b (1 - tanh(raw)^2)
+            cotangent = cotangent * self.metric_bound * (1.0 - th.tanh(raw) ** 2)
+        grad = cotangent @ self.factor_out.weight  # (..., n * n) @ (n * n, width_L) -> (..., width_L)
+        if self.potential_out is not None:  # V's head on the same trunk: its cotangent joins A's
+            grad = grad + self.potential_out.weight
+        for layer, z in zip(reversed(self.factor_hidden), reversed(pre_activations), strict=True):
+            # (..., width_l) @ (width_l, width_{l-1}) -> (..., width_{l-1})
+            grad = (grad * self._act_derivative(z)) @ layer.weight
+        if self.potential is not None:
+            grad = grad + self.potential.gradient(configuration)
+        return grad, dh_dp
 
 
 def autograd_input_gradient(function: Callable[[th.Tensor], th.Tensor], x: th.Tensor) -> th.Tensor:

@@ -86,11 +86,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
     :param hamiltonian_activation: a smooth activation of the Hamiltonian (see ``hamiltonian.ACTIVATIONS``).
     :param hamiltonian_form: ``"mlp"`` (the paper's: any scalar network H(q, p)) or ``"mechanical"``
         (:class:`~sb3_achgn.world_models.hamiltonian.MechanicalHamiltonian`: H = |A(q) p|^2 / 2 + V(q), a kinetic
-        energy quadratic in the momenta plus a potential; its gradient comes from autograd, a second graph per
-        step, so training costs more than with the MLP's hand-written gradient). A conserved H need only be some
-        function of the energy, F(E), on each region of the phase space (oscillations, rotations one way, the
-        other way); a kinetic energy that grows with |p| makes F increase on all of them (docs/world_models.md,
-        "Mechanical structure").
+        energy quadratic in the momenta plus a potential; its gradient is written out by hand too). A conserved H
+        need only be some function of the energy, F(E), on each region of the phase space (oscillations,
+        rotations one way, the other way); a kinetic energy that grows with |p| makes F increase on all of them
+        (docs/world_models.md, "Mechanical structure").
     :param action_mode: ``"embedding"`` (AC-HGN: a force on the momenta), ``"hamiltonian"`` (INP-HGN: H(q, p, a))
         or ``"none"`` (HGN).
     :param action_embedding: the form of AC-HGN's action force: ``"zero_force"``, ``"paper"`` or ``"affine"``.
@@ -102,9 +101,14 @@ class HamiltonianGenerativeNetwork(WorldModel):
         initialised H move the latent state at the pace of the observations.
     :param action_init_scale: multiplies the initial weights and bias of A_zeta's output layer (0: A_zeta starts at
         zero and the first impulses are learned from there, as zero-initialised residual branches are).
-    :param integrator: ``"euler"`` (the paper's) or ``"leapfrog"``.
-    :param hamiltonian_gradient: ``"analytic"`` (the hand-written backward pass) or ``"autograd"``
-        (``torch.autograd.grad(create_graph=True)``, the reference for tests and the speed benchmark).
+    :param integrator: one of :data:`~sb3_achgn.world_models.integrators.INTEGRATORS`: ``"euler"`` (the paper's),
+        ``"leapfrog"`` (symplectic for a separable H only), ``"stormer_verlet"`` or ``"midpoint"`` (symplectic and
+        time-reversible for any H, the mechanical one included).
+    :param hamiltonian_gradient: ``"analytic"`` (the hand-written backward pass, for either form of H) or
+        ``"autograd"`` (``torch.autograd.grad(create_graph=True)``, the reference for tests and the speed benchmark).
+    :param metric_bound: the mechanical H's bound b on its factor A(q) = b tanh(MLP(q)) (None: unbounded).
+    :param metric_floor: epsilon added to the mechanical H's inverse mass matrix A^T A (positive definite if > 0).
+    :param shared_trunk: the mechanical H's A(q) and V(q) read one hidden network (half the cost of its gradient).
     :param k_reconstruction: k_R.
     :param poisson: switch the Poisson constraint on.
     :param k_poisson: k_P (paper's Table 1).
@@ -151,6 +155,9 @@ class HamiltonianGenerativeNetwork(WorldModel):
         action_init_scale: float = 1.0,
         integrator: str = "euler",
         hamiltonian_gradient: str = "analytic",
+        metric_bound: float | None = None,
+        metric_floor: float = 0.0,
+        shared_trunk: bool = False,
         k_reconstruction: float = 0.02,
         poisson: bool = False,
         k_poisson: float = 0.01,
@@ -189,7 +196,8 @@ class HamiltonianGenerativeNetwork(WorldModel):
             action_mode=action_mode,
             action_embedding=action_embedding, decoding=decoding, learn_dt=learn_dt, dt_init=dt_init,
             time_scale=time_scale, action_init_scale=action_init_scale, integrator=integrator,
-            hamiltonian_gradient=hamiltonian_gradient, k_reconstruction=k_reconstruction, poisson=poisson,
+            hamiltonian_gradient=hamiltonian_gradient, metric_bound=metric_bound, metric_floor=metric_floor,
+            shared_trunk=shared_trunk, k_reconstruction=k_reconstruction, poisson=poisson,
             k_poisson=k_poisson, action_norm=action_norm, k_action=k_action, contrastive=contrastive,
             k_contrastive=k_contrastive, geco_kwargs=geco_kwargs, n_encoder_frames=n_encoder_frames,
             time_reversal=time_reversal,
@@ -211,7 +219,9 @@ class HamiltonianGenerativeNetwork(WorldModel):
         self.decoder = mlp(2 * n, obs_dim, hidden, activation)
         extra = act_dim if action_mode == "hamiltonian" else 0
         if hamiltonian_form == "mechanical":
-            self.hamiltonian_net = MechanicalHamiltonian(n, extra, tuple(hamiltonian_sizes), hamiltonian_activation)
+            self.hamiltonian_net = MechanicalHamiltonian(
+                n, extra, tuple(hamiltonian_sizes), hamiltonian_activation, metric_bound, metric_floor, shared_trunk
+            )
         else:
             self.hamiltonian_net = HamiltonianMLP(2 * n + extra, tuple(hamiltonian_sizes), hamiltonian_activation)
         self.action_net: nn.Sequential | None = None
@@ -259,20 +269,26 @@ class HamiltonianGenerativeNetwork(WorldModel):
         reverse_output: Callable[[th.Tensor], th.Tensor] | None = None,
     ) -> th.Tensor:
         """(f(x) + R_out f(R_in x)) / 2: ``function`` made equivariant (or, without ``reverse_output``, invariant)
-        under time reversal."""
-        direct, mirrored = function(x), function(reverse_input(x))
+        under time reversal.
+
+        Both readings go through ``function`` as one batch of twice the rows: on a CPU the small layers cost about
+        as much per call as per row, so this halves the symmetry's price (the two readings may differ from
+        separate calls in the last bit, as a matrix kernel sums a row by its position in the batch)."""
+        # (B, d) and (B, d) -> (2B, d) -> f -> two (B, d_out)
+        direct, mirrored = function(th.cat([x, reverse_input(x)], 0)).chunk(2, 0)
         return 0.5 * (direct + (mirrored if reverse_output is None else reverse_output(mirrored)))
 
     def _encoder_stats(self, frames_normalized: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         # (B, k, obs_dim) -> (B, k * obs_dim) -> mean and log-variance, each (B, 2n)
-        stats = self.encoder(frames_normalized.flatten(1))
-        mean, log_var = stats.chunk(2, -1)
-        if self.time_reversal:  # mean(R x) = (m_q, -m_p), var(R x) = var(x): average the two readings
-            reversed_mean, reversed_log_var = self.encoder(
-                self.reverse_observation(frames_normalized).flatten(1)
-            ).chunk(2, -1)
-            mean = 0.5 * (mean + self.reverse_latent(reversed_mean))
-            log_var = 0.5 * (log_var + reversed_log_var)
+        if not self.time_reversal:
+            mean, log_var = self.encoder(frames_normalized.flatten(1)).chunk(2, -1)
+            return mean, log_var.clamp(-10.0, 5.0)
+        # mean(R x) = (m_q, -m_p), var(R x) = var(x): average the two readings, one batch of 2B rows
+        both = th.cat([frames_normalized, self.reverse_observation(frames_normalized)], 0).flatten(1)
+        direct, mirrored = self.encoder(both).chunk(2, 0)
+        (mean, log_var), (reversed_mean, reversed_log_var) = direct.chunk(2, -1), mirrored.chunk(2, -1)
+        mean = 0.5 * (mean + self.reverse_latent(reversed_mean))
+        log_var = 0.5 * (log_var + reversed_log_var)
         return mean, log_var.clamp(-10.0, 5.0)
 
     def _transform(self, z: th.Tensor) -> th.Tensor:
@@ -305,9 +321,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
         if self.action_net is None:
             return None
         if self.time_reversal:  # a force is even under time reversal: F(R x, a) = F(x, a)
-            # the mirrored pass first: the order the committed results ran with (gradients equal bit for bit)
-            reversed_force = self._force(self.reverse_observation(x_normalized), action)
-            return 0.5 * (self._force(x_normalized, action) + reversed_force)
+            # one batch of 2B rows, as in _mirror_average: (B, obs_dim) x 2 -> (2B, obs_dim) -> (2B, n) -> (B, n) x 2
+            both = th.cat([x_normalized, self.reverse_observation(x_normalized)], 0)
+            direct, mirrored = self._force(both, th.cat([action, action], 0)).chunk(2, 0)
+            return 0.5 * (direct + mirrored)
         return self._force(x_normalized, action)
 
     def _force(self, x_normalized: th.Tensor, action: th.Tensor) -> th.Tensor:
@@ -420,11 +437,12 @@ register_world_model("achgn_paper", HamiltonianGenerativeNetwork, action_embeddi
 register_world_model(
     "achgn_star_paper", HamiltonianGenerativeNetwork, learn_dt=True, action_embedding="paper", decoding="absolute"
 )
-# Mechanical structure built in: H = |A(q) p|^2 / 2 + V(q) and the time-reversal symmetry (docs/world_models.md).
-register_world_model("achgn_mech", HamiltonianGenerativeNetwork, hamiltonian_form="mechanical", time_reversal=True)
-register_world_model(
-    "achgn_star_mech", HamiltonianGenerativeNetwork, learn_dt=True, hamiltonian_form="mechanical", time_reversal=True
-)
+# Mechanical structure built in: H = |A(q) p|^2 / 2 + V(q) and the time-reversal symmetry (docs/world_models.md),
+# stepped by the implicit midpoint rule, symplectic for this non-separable H (explicit Euler's open-loop rollouts blew
+# up on the acrobot and the chains), with A and V on one trunk (half the gradient's cost).
+MECHANICAL = {"hamiltonian_form": "mechanical", "time_reversal": True, "integrator": "midpoint", "shared_trunk": True}
+register_world_model("achgn_mech", HamiltonianGenerativeNetwork, **MECHANICAL)
+register_world_model("achgn_star_mech", HamiltonianGenerativeNetwork, learn_dt=True, **MECHANICAL)
 register_world_model("achgn_poiss", HamiltonianGenerativeNetwork, poisson=True)
 register_world_model("achgn_act", HamiltonianGenerativeNetwork, action_norm=True)
 register_world_model("achgn_contr", HamiltonianGenerativeNetwork, contrastive=True)

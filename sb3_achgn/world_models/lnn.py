@@ -13,6 +13,7 @@ from torch.nn import functional as F
 
 from sb3_achgn.envs.systems import PhysicsSpec
 from sb3_achgn.world_models.base import WorldModel
+from sb3_achgn.world_models.coordinates import ConfigurationFeatures
 from sb3_achgn.world_models.hamiltonian import ACTIVATIONS
 from sb3_achgn.world_models.registry import register_world_model
 
@@ -134,17 +135,7 @@ class LagrangianNetwork(WorldModel):
         placement = th.zeros(n * n, n_entries)
         placement[th.cat([th.arange(n) * (n + 1), rows * n + cols]), th.arange(n_entries)] = 1.0
         self.register_buffer("_placement", placement, persistent=False)
-        # trig(q)'s derivatives are linear in trig(q): d cos q / dq = -sin q, d sin q / dq = cos q, dx / dx = 1, so
-        # d trig_j / dq_k = sum_l rotation[k, j, l] trig_l + shift[k, j], with exact 0 / +-1 entries in any dtype.
-        rotation, shift = th.zeros(n, trig_dim, trig_dim), th.zeros(n, trig_dim)
-        for j, entry in enumerate(physics_spec.observation_layout[:trig_dim]):
-            if entry.kind == "position":
-                shift[entry.coordinate, j] = 1.0
-            else:
-                partner = physics_spec.obs_index("sin" if entry.kind == "cos" else "cos", entry.coordinate)
-                rotation[entry.coordinate, j, partner] = -1.0 if entry.kind == "cos" else 1.0
-        self.register_buffer("_trig_rotation", rotation, persistent=False)
-        self.register_buffer("_trig_shift", shift, persistent=False)
+        self.features = ConfigurationFeatures(physics_spec)  # trig(q) and its exact Jacobian
         self._record_config(
             n_encoder_frames=n_encoder_frames,
             hidden_sizes=[int(h) for h in hidden_sizes],
@@ -158,7 +149,7 @@ class LagrangianNetwork(WorldModel):
     # -- the Lagrangian ------------------------------------------------------------------------------------------
     def trig(self, q: th.Tensor) -> th.Tensor:
         """``q (..., n) -> (..., n_positions)``: the observation's position entries (raw x, cos and sin of angles)."""
-        return self.spec.generalized_to_obs(q, q)[..., : self.spec.n_positions]
+        return self.features(q)
 
     def _cholesky(self, raw: th.Tensor) -> th.Tensor:
         """Network outputs ``(..., n_entries)`` (diagonal first) -> lower-triangular ``(..., n, n)``."""
@@ -186,11 +177,12 @@ class LagrangianNetwork(WorldModel):
 
         For the networks, forward-mode derivatives along the n coordinates are written out as plain torch operations
         (as DeLaN does), one graph for autograd w.r.t. the parameters and ~5x faster than torch.func.jvp at these
-        sizes. trig(q)'s derivative is linear in trig(q) (see ``_trig_rotation``). Closed forms go through torch.func.
+        sizes. trig(q)'s derivative is linear in trig(q) (:class:`ConfigurationFeatures`). Closed forms go through
+        torch.func.
         """
         eye = th.eye(self.n, dtype=q.dtype, device=q.device)
         trig = self.trig(q)  # (B, P) and its derivatives (B, k, P)
-        d_trig = th.einsum("kjl,bl->bkj", self._trig_rotation, trig) + self._trig_shift
+        d_trig = self.features.jacobian(trig)
         if self.mass_net is None:
             # Per sample (n,) -> (n, n, k), batched: (B, i, j, k) -> (B, k, i, j)
             mass, d_mass = self._mass_matrix(q), vmap(jacfwd(self._mass_matrix))(q).permute(0, 3, 1, 2)

@@ -1,0 +1,66 @@
+"""The mechanical AC-HGN (``achgn_mech``) as registered: its unforced flow on the chains, save/load, and the Dyna
+with its default, vectorised ensemble."""
+
+import pytest
+import torch as th
+
+from sb3_achgn.data import generate_trajectories
+from sb3_achgn.dyna import ACHGNDyna
+from sb3_achgn.world_models import WorldModelEnsemble, load_world_model, make_world_model, save_world_model
+
+
+def unforced_drift(system: str, integrator: str, steps: int = 1000) -> tuple[bool, float]:
+    """Whether 1000 unforced steps stay finite, and the largest relative change of the learned H over them."""
+    th.manual_seed(0)
+    # time_scale 3: a flow three times faster than at initialisation, as a trained model's can be
+    model = make_world_model("achgn_mech", system=system, integrator=integrator, time_scale=3.0).double()
+    data = generate_trajectories(system, 2, 30, seed=0, initial_states="whole_range")
+    x = th.tensor(data.observations.reshape(-1, data.observations.shape[-1]), dtype=th.float64)
+    model.set_normalization(x, th.zeros(len(x), model.act_dim, dtype=th.float64))
+    with th.no_grad():
+        latent = model.encode(x[::5, None])
+        start = model.hamiltonian(latent)
+        zero = th.zeros(len(latent), model.act_dim, dtype=th.float64)
+        for _ in range(steps):
+            latent = model.step(latent, zero)
+        drift = ((model.hamiltonian(latent) - start).abs() / (start.abs() + 1.0)).max().item()
+    return bool(th.isfinite(latent).all()), drift
+
+
+@pytest.mark.parametrize("system", ["acrobot", "cart3pole", "acro3bot"])
+def test_the_registered_integrator_keeps_a_long_unforced_rollout_finite_and_its_energy(system):
+    """The midpoint rule that ``achgn_mech`` runs with keeps H to 1e-2 over 1000 steps of the chains' flow, where
+    explicit Euler (the paper's scheme, and ``achgn_mech``'s before) changes it by more than 10 %."""
+    assert make_world_model("achgn_mech", system=system).integrator == "midpoint"
+    finite, drift = unforced_drift(system, "midpoint")
+    assert finite and drift < 1e-2
+    finite, euler_drift = unforced_drift(system, "euler")
+    assert euler_drift > 0.1
+
+
+def test_the_mechanical_form_saves_and_loads(tmp_path):
+    model = make_world_model("achgn_mech", system="cartpole", hidden_sizes=(32, 32), hamiltonian_sizes=(32, 32))
+    data = generate_trajectories("cartpole", 2, 20, seed=0)
+    x = th.tensor(data.observations, dtype=th.float32)
+    actions = th.tensor(data.actions[:, :8], dtype=th.float32)
+    model.set_normalization(x.reshape(-1, x.shape[-1]), actions.reshape(-1, 1))
+    path = save_world_model(model, tmp_path / "mech.pt")
+    again = load_world_model(path, name="achgn_mech", system="cartpole")
+    assert again.hamiltonian_net.potential_out is not None and again.integrator == "midpoint"
+    th.testing.assert_close(again.rollout(x[:, 0], actions), model.rollout(x[:, 0], actions), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("world_model", ["achgn_mech", "achgn_coords"])
+def test_the_dyna_refits_and_imagines_with_its_default_ensemble(world_model):
+    """``ACHGNDyna("MlpPolicy", "Pendulum-v1", world_model="achgn_mech")`` once crashed at its first refit: the
+    ensemble's vmap met autograd's input gradient. Default ensemble size, Pendulum-v1's coordinates."""
+    agent = ACHGNDyna(
+        "MlpPolicy", "Pendulum-v1", world_model=world_model, learning_starts=50, model_learning_starts=100,
+        model_train_freq=100, model_gradient_steps=5, model_window=4, model_batch_size=16, rollout_freq=50,
+        rollout_horizon=2, branches_per_step=1, imagined_buffer_steps=200, policy_kwargs={"net_arch": [32, 32]},
+        world_model_kwargs={"hamiltonian_sizes": (32, 32), "hidden_sizes": (32, 32)}, seed=0,
+    )  # fmt: skip
+    assert isinstance(agent.world_model, WorldModelEnsemble) and agent.ensemble_size > 1
+    agent.learn(150)
+    assert agent.last_refit is not None and agent.last_refit.steps == 5
+    assert agent.imagined_buffer.size() > 0
