@@ -58,9 +58,34 @@ def test_the_dyna_refits_and_imagines_with_its_default_ensemble(world_model):
         "MlpPolicy", "Pendulum-v1", world_model=world_model, learning_starts=50, model_learning_starts=100,
         model_train_freq=100, model_gradient_steps=5, model_window=4, model_batch_size=16, rollout_freq=50,
         rollout_horizon=2, branches_per_step=1, imagined_buffer_steps=200, policy_kwargs={"net_arch": [32, 32]},
-        world_model_kwargs={"hamiltonian_sizes": (32, 32), "hidden_sizes": (32, 32)}, seed=0,
+        world_model_kwargs={"hamiltonian_sizes": (32, 32), "hidden_sizes": (32, 32)}, gradient_steps=1, batch_size=32,
+        seed=0,
     )  # fmt: skip
     assert isinstance(agent.world_model, WorldModelEnsemble) and agent.ensemble_size > 1
     agent.learn(150)
     assert agent.last_refit is not None and agent.last_refit.steps == 5
     assert agent.imagined_buffer.size() > 0
+
+
+SMALL_AGENT = {"learning_starts": 10, "policy_kwargs": {"net_arch": [16, 16]}, "seed": 0}
+
+
+def test_the_default_world_model_is_ac_hgn_in_coordinates_where_the_task_has_them(tmp_path, capsys):
+    agent = ACHGNDyna("MlpPolicy", "Pendulum-v1", verbose=1, **SMALL_AGENT)
+    assert agent.world_model_name == "achgn_coords" and agent.world_model.members.name == "achgn_coords"
+    assert "world model 'achgn_coords': AC-HGN in the task's coordinates" in capsys.readouterr().out
+    agent.save(tmp_path / "agent")
+    loaded = ACHGNDyna.load(tmp_path / "agent")
+    assert loaded.world_model_name == "achgn_coords" and not loaded._world_model_default
+    # A named model is built as named: the registry's achgn is the AC-HGN that learns its phase space.
+    assert ACHGNDyna("MlpPolicy", "pendulum", world_model="achgn", **SMALL_AGENT).world_model_name == "achgn"
+
+
+def test_without_coordinates_the_default_falls_back_to_the_latent_ac_hgn_and_says_why():
+    with pytest.warns(UserWarning, match=r"'achgn', AC-HGN with a learned phase space: the task has no coordinates"):
+        agent = ACHGNDyna("MlpPolicy", "Swimmer-v5", **SMALL_AGENT)
+    assert agent.world_model_name == "achgn"
+    kwargs = {"latent_dim": 4}  # a latent AC-HGN's keyword: the coordinate form cannot take it
+    with pytest.warns(UserWarning, match=r"world_model_kwargs \['latent_dim'\] are not 'achgn_coords''s"):
+        agent = ACHGNDyna("MlpPolicy", "pendulum", world_model_kwargs=kwargs, **SMALL_AGENT)
+    assert agent.world_model_name == "achgn" and agent.world_model.members.latent_dim == 4

@@ -10,6 +10,7 @@ is built, refit, saved and loaded (:class:`~sb3_achgn.dyna.archive.DynaArchiveMi
 from __future__ import annotations
 
 import inspect
+import warnings
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -40,7 +41,12 @@ from sb3_achgn.world_models import (
 )
 from sb3_achgn.world_models.convolutions import CHANNELS
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
-from sb3_achgn.world_models.registry import task_coordinates, world_model_class
+from sb3_achgn.world_models.registry import (
+    DEFAULT_WITHOUT_COORDINATES,
+    default_world_model,
+    task_coordinates,
+    world_model_class,
+)
 
 SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")
 MODEL_MAX_HOLDOUT = 1000
@@ -62,8 +68,11 @@ class WorldModelMixin(DynaArchiveMixin):
     ``termination_source`` say which is used. All of them are torch functions, differentiable where they are
     smooth (the seven systems' reward, the closed forms, the learned reward head).
 
-    :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...) or a
-        :class:`WorldModel` subclass (``ensemble_size=1`` only).
+    :param world_model: None (default): AC-HGN in its best measured form for the task, ``"achgn_coords"`` (AC-HGN in
+        the task's coordinates) where the task has coordinates (the seven systems, Pendulum-v1), else ``"achgn"``;
+        the choice and its reason are logged once (printed with ``verbose >= 1``; a warning where the task has no
+        coordinates). Or a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...), built as
+        named, or a :class:`WorldModel` subclass (``ensemble_size=1`` only).
     :param world_model_kwargs: keyword arguments of the world model (of each member).
     :param ensemble_size: members of the world-model ensemble (1: a single model).
     :param n_elites: members that predict (a random elite per imagined transition or trajectory).
@@ -88,7 +97,7 @@ class WorldModelMixin(DynaArchiveMixin):
         policy: str | type,
         env: gym.Env | Any | str,
         *,
-        world_model: str | type[WorldModel] = "achgn",
+        world_model: str | type[WorldModel] | None = None,
         world_model_kwargs: dict[str, Any] | None = None,
         ensemble_size: int = 7,
         n_elites: int = 5,
@@ -109,6 +118,9 @@ class WorldModelMixin(DynaArchiveMixin):
     ) -> None:
         if isinstance(env, str):
             env = resolve_env_id(env)  # the seven systems' short names work here too
+        # None: chosen in _setup_model, once the task's coordinates are known (DEFAULT_WITHOUT_COORDINATES till then)
+        self._world_model_default = world_model is None
+        world_model = DEFAULT_WITHOUT_COORDINATES if world_model is None else world_model
         self.world_model_name = world_model if isinstance(world_model, str) else world_model.__name__
         self.world_model_class = None if isinstance(world_model, str) else world_model
         self.pixel_model = isinstance(world_model, str) and world_model in PIXEL_WORLD_MODELS
@@ -226,6 +238,14 @@ class WorldModelMixin(DynaArchiveMixin):
         self._physics_spec = spec
         # The closed forms read state vectors: an agent on frames learns its rewards and terminations.
         self._task = None if self.pixel_model else task_functions(setting["env_id"])
+        if self._world_model_default:  # a new agent with no world model named; `load` restores the choice made
+            has_coordinates = spec is not None or (self._task is not None and self._task.coordinates is not None)
+            self.world_model_name, why = default_world_model(has_coordinates, self.world_model_kwargs)
+            self._world_model_default = False
+            if self.world_model_name == DEFAULT_WITHOUT_COORDINATES:
+                warnings.warn(f"{type(self).__name__}: {why}", stacklevel=2)
+            elif self.verbose:
+                print(f"{type(self).__name__}: {why}")
         self.world_model = self._build_world_model(setting, self._world_model_spec(spec)).to(self.device)
         self.world_model_trainer = WorldModelTrainer(
             self.world_model, gradient_steps=self.model_gradient_steps, batch_size=self.model_batch_size,

@@ -107,7 +107,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m sb3_achgn.dyna", description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Pendulum-v1", help="a system's short name or any Gymnasium id")
     parser.add_argument("--timesteps", type=int, default=5000, help="the most environment steps of training")
-    parser.add_argument("--world-model", default="achgn", help="a world-model registry name")
+    parser.add_argument(
+        "--world-model", default=None,
+        help="a world-model registry name (default: AC-HGN in its best form for the task, as ACHGNDyna chooses)",
+    )  # fmt: skip
     parser.add_argument(
         "--branch-starts", choices=("replay", "whole_range"), default="replay",
         help="where imagined branches start: replay states, or half of them over the task's whole range",
@@ -167,7 +170,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "files": {"model": output / "model.zip", "learning_curve": curve, "evaluations": output / "evaluations.npz"},
     }
     scale = SCALES.get(env_id, "returns in [0, 1000]" if env_id.startswith("sb3_achgn/") else "")
-    where = f"{args.world_model}, {args.branch_starts} branches"
+    where = f"{model.world_model_name}, {args.branch_starts} branches"
     print(f"ACHGNDyna ({where}) on {env_id}, {model.num_timesteps} steps, seed {args.seed} ({scale}):")
     print(f"  mean evaluation return {result['eval_mean']:.1f} ± {result['eval_std']:.1f} over {args.eval_episodes} "
           f"episodes; random policy {result['random_mean']:.1f}")  # fmt: skip

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from typing import Any
 
@@ -57,6 +58,38 @@ def task_coordinates(
     model or task. ``params``: the model's hyperparameters, its registry preset included."""
     task = task_functions(env_id) if cls.needs_spec(params or {}) else None
     return task.coordinates if task is not None else None
+
+
+DEFAULT_WITH_COORDINATES, DEFAULT_WITHOUT_COORDINATES = "achgn_coords", "achgn"
+"""What the agents build when no world model is named: AC-HGN in its best measured form for the task
+(docs/world_models.md, "AC-HGN in the task's coordinates")."""
+
+
+def default_world_model(has_coordinates: bool, kwargs: Mapping[str, Any] | None = None) -> tuple[str, str]:
+    """The registry name an agent builds with ``world_model=None``, and why (a line for the log).
+
+    ``achgn_coords`` where the task has coordinates (a :class:`PhysicsSpec`) and every keyword in ``kwargs`` is
+    one of its own; else ``achgn``, the AC-HGN that learns its phase space.
+    """
+    cls, _ = world_model_class(DEFAULT_WITH_COORDINATES)
+    own = set(inspect.signature(cls.__init__).parameters)
+    foreign = sorted(set(kwargs or {}) - own)
+    if has_coordinates and not foreign:
+        return DEFAULT_WITH_COORDINATES, (
+            f"world model {DEFAULT_WITH_COORDINATES!r}: AC-HGN in the task's coordinates (the best measured AC-HGN "
+            f"form where a task has them; world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead)"
+        )
+    reason = (
+        f"world_model_kwargs {foreign} are not {DEFAULT_WITH_COORDINATES!r}'s"
+        if has_coordinates
+        else "the task has no coordinates (a PhysicsSpec: the seven systems, "
+        + ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
+        + ")"
+    )
+    return DEFAULT_WITHOUT_COORDINATES, (
+        f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the "
+        f"coordinate form {DEFAULT_WITH_COORDINATES!r} does not apply"
+    )
 
 
 def _spec_of(system: str | PhysicsSpec) -> PhysicsSpec:
