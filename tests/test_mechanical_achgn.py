@@ -89,3 +89,9 @@ def test_without_coordinates_the_default_falls_back_to_the_latent_ac_hgn_and_say
     with pytest.warns(UserWarning, match=r"world_model_kwargs \['latent_dim'\] are not 'achgn_coords''s"):
         agent = ACHGNDyna("MlpPolicy", "pendulum", world_model_kwargs=kwargs, **SMALL_AGENT)
     assert agent.world_model_name == "achgn" and agent.world_model.members.latent_dim == 4
+
+
+def test_on_a_system_with_a_cart_the_default_is_the_mechanical_ac_hgn(capsys):
+    agent = ACHGNDyna("MlpPolicy", "cartpole", verbose=1, **SMALL_AGENT)
+    assert agent.world_model_name == "achgn_mech" and agent.world_model.members.integrator == "midpoint"
+    assert "world model 'achgn_mech': the mechanical AC-HGN (a cart" in capsys.readouterr().out

@@ -239,8 +239,8 @@ class WorldModelMixin(DynaArchiveMixin):
         # The closed forms read state vectors: an agent on frames learns its rewards and terminations.
         self._task = None if self.pixel_model else task_functions(setting["env_id"])
         if self._world_model_default:  # a new agent with no world model named; `load` restores the choice made
-            has_coordinates = spec is not None or (self._task is not None and self._task.coordinates is not None)
-            self.world_model_name, why = default_world_model(has_coordinates, self.world_model_kwargs)
+            coordinates = spec if spec is not None else (self._task.coordinates if self._task is not None else None)
+            self.world_model_name, why = default_world_model(coordinates, self.world_model_kwargs)
             self._world_model_default = False
             if self.world_model_name == DEFAULT_WITHOUT_COORDINATES:
                 warnings.warn(f"{type(self).__name__}: {why}", stacklevel=2)

@@ -60,35 +60,45 @@ def task_coordinates(
     return task.coordinates if task is not None else None
 
 
-DEFAULT_WITH_COORDINATES, DEFAULT_WITHOUT_COORDINATES = "achgn_coords", "achgn"
+DEFAULT_WITH_COORDINATES, DEFAULT_WITH_A_CART, DEFAULT_WITHOUT_COORDINATES = "achgn_coords", "achgn_mech", "achgn"
 """What the agents build when no world model is named: AC-HGN in its best measured form for the task
-(docs/world_models.md, "AC-HGN in the task's coordinates")."""
+(docs/world_models.md, "AC-HGN in the task's coordinates"). On the systems with a cart (a slide) ``achgn_coords``'s
+learned inverse mass matrix reached its floor in training (non-finite steps on cartpole and cart2pole, a diverged
+cart3pole on whole-range data), so there the mechanical AC-HGN, finite on all seven systems, is the default."""
 
 
-def default_world_model(has_coordinates: bool, kwargs: Mapping[str, Any] | None = None) -> tuple[str, str]:
-    """The registry name an agent builds with ``world_model=None``, and why (a line for the log).
+def default_world_model(spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | None = None) -> tuple[str, str]:
+    """The registry name an agent builds with ``world_model=None`` for a task with coordinates ``spec`` (None: none),
+    and why (a line for the log).
 
-    ``achgn_coords`` where the task has coordinates (a :class:`PhysicsSpec`) and every keyword in ``kwargs`` is
-    one of its own; else ``achgn``, the AC-HGN that learns its phase space.
+    ``achgn_coords`` where the task has coordinates and no cart, ``achgn_mech`` where it has a cart, provided every
+    keyword in ``kwargs`` is the chosen model's own; else ``achgn``, the AC-HGN that learns its phase space.
     """
-    cls, _ = world_model_class(DEFAULT_WITH_COORDINATES)
-    own = set(inspect.signature(cls.__init__).parameters)
-    foreign = sorted(set(kwargs or {}) - own)
-    if has_coordinates and not foreign:
-        return DEFAULT_WITH_COORDINATES, (
-            f"world model {DEFAULT_WITH_COORDINATES!r}: AC-HGN in the task's coordinates (the best measured AC-HGN "
-            f"form where a task has them; world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead)"
+    if spec is not None:
+        name = DEFAULT_WITH_A_CART if spec.has_cart else DEFAULT_WITH_COORDINATES
+        cls, _ = world_model_class(name)
+        own = set(inspect.signature(cls.__init__).parameters)
+        foreign = sorted(set(kwargs or {}) - own)
+        if not foreign:
+            form = (
+                "the mechanical AC-HGN (a cart: docs/world_models.md)"
+                if spec.has_cart
+                else ("AC-HGN in the task's coordinates")
+            )
+            return name, (
+                f"world model {name!r}: {form}, the best measured AC-HGN form where a task has coordinates; "
+                f"world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead"
+            )
+        reason = f"world_model_kwargs {foreign} are not {name!r}'s"
+    else:
+        reason = (
+            "the task has no coordinates (a PhysicsSpec: the seven systems, "
+            + ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
+            + ")"
         )
-    reason = (
-        f"world_model_kwargs {foreign} are not {DEFAULT_WITH_COORDINATES!r}'s"
-        if has_coordinates
-        else "the task has no coordinates (a PhysicsSpec: the seven systems, "
-        + ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
-        + ")"
-    )
     return DEFAULT_WITHOUT_COORDINATES, (
-        f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the "
-        f"coordinate form {DEFAULT_WITH_COORDINATES!r} does not apply"
+        f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the forms "
+        "that read the task's coordinates do not apply"
     )
 
 
