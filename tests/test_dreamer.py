@@ -1,6 +1,7 @@
 """ACHGNDreamer: the λ-return by hand, gradients through the model into the actor only, save/load, non-finite
 updates, ensembles (one elite per trajectory), determinism and clear errors."""
 
+import copy
 import statistics
 
 import numpy as np
@@ -10,7 +11,7 @@ import torch as th
 from sb3_achgn.benchmarks import speed
 from sb3_achgn.benchmarks.dreamer_speed import bench_dreamer_step_cost
 from sb3_achgn.dreamer import ACHGNDreamer, imagine, lambda_returns
-from sb3_achgn.dyna import ACHGNDyna, WorldModelMismatchError
+from sb3_achgn.dyna import ACHGNDyna, NoRefitError, WorldModelMismatchError
 from sb3_achgn.utils.cli import format_assignments
 from sb3_achgn.world_models import WORLD_MODELS, WorldModelEnsemble, make_world_model
 from sb3_achgn.world_models.spaces import UnsupportedSpaceError
@@ -138,15 +139,44 @@ def test_save_load_predicts_identically_and_keeps_learning(tmp_path):
     assert loaded._n_updates > updates and loaded.last_refit is not None
 
 
-def test_non_finite_update_is_skipped_and_counted():
+def test_a_non_finite_row_is_dropped_from_its_update_not_the_update():
     agent = trained()
-    before = state(agent.policy)
     start = th.as_tensor(agent.replay_buffer.observations[:16, 0]).clone()
     start[3, 0] = float("nan")
-    assert agent.behaviour_update(start) == {}
-    assert agent.nonfinite_updates == 1
+    good = th.arange(16) != 3
+    saved = [copy.deepcopy(module.state_dict()) for module in (agent.policy, agent.actor.optimizer,
+                                                                agent.critic.optimizer)]  # fmt: skip
+    th.manual_seed(5)
+    with pytest.warns(UserWarning, match="1 of 16 imagined trajectories were not finite"):
+        with_nan = agent.behaviour_update(start)
+    after_nan = state(agent.policy)
+    assert with_nan and agent.nonfinite_rows == 1 and agent.nonfinite_updates == 0
+    for module, saved_state in zip((agent.policy, agent.actor.optimizer, agent.critic.optimizer), saved, strict=True):
+        module.load_state_dict(saved_state)
+    agent._n_updates -= 1
+    th.manual_seed(5)
+    assert agent.behaviour_update(start[good]) == with_nan  # the update the 15 finite rows make alone
+    assert_same(state(agent.policy), after_nan)
+    assert not th.equal(after_nan["actor.mu.weight"], saved[0]["actor.mu.weight"])
+    # Every row non-finite: nothing to update with, skipped and counted.
+    before = state(agent.policy)
+    assert agent.behaviour_update(th.full_like(start, float("nan"))) == {}
+    assert agent.nonfinite_updates == 1 and agent.nonfinite_rows == 17
     assert_same(state(agent.policy), before)
     assert all(parameter.grad is None for parameter in agent.actor.parameters())
+
+
+def test_the_dreamer_learns_where_early_episodes_are_shorter_than_its_window():
+    # Random InvertedPendulum-v5 episodes last about 5 steps: no 16-step window for a while. After model_train_freq
+    # steps without one the refits take the longest windows there are (model_min_window=2 by default).
+    agent = make("dnn", env="InvertedPendulum-v5", model_window=16, learning_starts=100, model_train_freq=50)
+    with pytest.warns(UserWarning, match=r"no refit windows of model_window=16 steps for 50 steps"):
+        agent.learn(300)
+    assert agent.last_refit is not None and agent._n_updates > 0
+    assert 2 <= agent.refit_window < 16 and agent.refits_skipped == 50  # the first due refit, then every one
+    with pytest.raises(NoRefitError, match="no world-model refit for 100"):  # no fallback: waits, then an error
+        make("dnn", env="InvertedPendulum-v5", model_window=16, learning_starts=100, model_train_freq=10,
+             model_min_window=None).learn(300)  # fmt: skip
 
 
 def test_same_seed_same_run():

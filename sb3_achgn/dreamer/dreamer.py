@@ -12,6 +12,8 @@ and the reward into the actor (Dreamer: Hafner et al., 2020).
 
 from __future__ import annotations
 
+import math
+import warnings
 from contextlib import contextmanager
 from typing import Any, ClassVar
 
@@ -27,7 +29,7 @@ from torch import nn
 
 from sb3_achgn.dreamer.imagination import imagine, lambda_returns
 from sb3_achgn.dreamer.policy import DreamerPolicy
-from sb3_achgn.dyna.keywords import check_integers
+from sb3_achgn.dyna.keywords import check_integers, check_positive, is_number
 from sb3_achgn.dyna.model_based import WorldModelMixin
 from sb3_achgn.world_models import WorldModel
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS
@@ -99,6 +101,9 @@ class DreamerLearner(OffPolicyAlgorithm):
         _check_learner_keywords(self)
         self.nonfinite_updates = 0
         """Behaviour updates skipped because a loss or a gradient was not finite."""
+        self.nonfinite_rows = 0
+        """Start states dropped from their behaviour update because their imagined trajectory was not finite."""
+        self._warned_nonfinite_rows = False
         if _init_setup_model:
             self._setup_model()
 
@@ -132,7 +137,9 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
       target critic V'. Critic loss ½ Σ_t (V(s_t) - sg(V_λ(s_t)))²; actor loss -Σ_t (V_λ(s_t) - η log π(a_t|s_t)),
       η = ``entropy_coef`` 1e-4, gradients through the model and the reward into the actor only (the model, reward
       head and target critic are frozen); both averaged over the batch. AdamW (``learning_rate`` 3e-4), gradient
-      norms clipped at ``max_grad_norm`` = 100; an update with a non-finite loss or gradient is skipped and counted
+      norms clipped at ``max_grad_norm`` = 100. A start state whose imagined trajectory is not finite (a state,
+      reward, termination or value) is dropped from its update and counted (``nonfinite_rows``,
+      ``dreamer/nonfinite_rows``); an update whose loss or gradient is still not finite is skipped and counted
       (``nonfinite_updates``, ``dreamer/nonfinite_updates``). V' is hard-copied from V every
       ``target_update_interval`` = 100 updates.
     - Evaluation (``predict(deterministic=True)``) acts with tanh(μ).
@@ -144,6 +151,10 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
     :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn"``, ``"lnn"``, ...) or a
         :class:`WorldModel` subclass; with ``ensemble_size`` > 1, each imagined trajectory follows a random elite.
     :param model_learning_starts: environment steps before the first refit (None: ``learning_starts``).
+    :param model_min_window: where no window of ``model_window`` steps could be cut for ``model_train_freq`` steps
+        (a task whose early episodes are shorter, as random InvertedPendulum-v5 episodes of about 5 steps), a refit
+        trains on the longest windows it can cut, down to this many steps (2: within episodes of any length >= 2;
+        ``world_model/window`` logs the window used); None: the refit waits for ``model_window``-step windows.
     :param kwargs: :class:`DreamerLearner`'s keywords (above) and the other world-model keywords.
     """
 
@@ -160,8 +171,10 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         model_gradient_steps: int = 10_000,
         model_patience: int = 0,
         model_learning_starts: int | None = None,
+        model_min_window: int | None = 2,
         **kwargs: Any,
     ) -> None:
+        check_integers({"learning_starts": learning_starts}, 0)  # before model_learning_starts takes its value
         if isinstance(world_model, str) and world_model in PIXEL_WORLD_MODELS:
             raise ValueError(
                 f"ACHGNDreamer trains its actor through a state world model, not {world_model!r}: its actor and "
@@ -173,8 +186,12 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
             n_elites=n_elites, model_train_freq=model_train_freq, model_gradient_steps=model_gradient_steps,
             model_patience=model_patience,
             model_learning_starts=learning_starts if model_learning_starts is None else model_learning_starts,
-            **kwargs,
+            model_min_window=model_min_window, **kwargs,
         )  # fmt: skip
+
+    def _check_keywords(self) -> None:
+        super()._check_keywords()
+        _check_learner_keywords(self)
 
     # -- training ------------------------------------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
@@ -193,6 +210,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
                 logs[key].append(value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("dreamer/nonfinite_updates", self.nonfinite_updates)
+        self.logger.record("dreamer/nonfinite_rows", self.nonfinite_rows)
         for key, values in logs.items():
             if values:
                 self.logger.record(f"dreamer/{key}", float(np.mean(values)))
@@ -210,7 +228,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         finite = th.isfinite(obs).all(-1, keepdim=True)  # (B, 1)
         if not bool(finite.all()):
             # A prediction that blew up: the actor (whose Gaussian refuses NaN) acts on zeros there, while the NaN
-            # state's reward and value make the losses non-finite, and the update is skipped and counted.
+            # state makes its row non-finite, and the row is dropped from the update (behaviour_update).
             obs = th.where(finite, obs, th.zeros_like(obs))
         return self.actor.action_log_prob(self._policy_input(obs))
 
@@ -218,29 +236,32 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         """One update of the actor and the critic from the start states ``observations (B, obs_dim)`` (raw).
 
         Returns the losses and the mean imagined λ-return of the start states; an empty dict if it was skipped as
-        non-finite (nothing changes then).
+        non-finite (nothing changes then). Rows (start states) whose imagined trajectory is not finite anywhere (a
+        state, reward, termination, log-probability or value) are dropped and counted (``nonfinite_rows``): the
+        update is computed again on the other rows from the same random state, so it is the update those rows
+        alone would have made (a NaN row cannot be masked out of one backward pass: 0 * NaN is NaN).
         """
-        with frozen(self.world_model, self.reward_head, self.termination_head):
-            trajectory = imagine(
-                self.world_model, observations, self._act, self.imagination_horizon, self._elite_generator
-            )
-            states, actions = trajectory.states, trajectory.actions
-            horizon, batch = actions.shape[:2]
-            # (T, B, ...) -> (T * B, ...) for the reward and termination functions, back to (T, B)
-            flat = (states[:-1].flatten(0, 1), actions.flatten(0, 1), states[1:].flatten(0, 1))
-            rewards = self._imagined_reward(*flat).float().reshape(horizon, batch)
-            continues = 1.0 - self._imagined_done(*flat).detach().float().reshape(horizon, batch)
-        next_values = self.critic_target(self._policy_input(states[1:].flatten(0, 1))).reshape(horizon, batch)
-        returns = lambda_returns(rewards, next_values, continues, self.gamma, self.return_lambda)  # (T, B)
-        # w_t = c_0 ... c_{t-1}: a step after a termination carries no weight
-        weights = th.cat([th.ones_like(continues[:1]), th.cumprod(continues, 0)[:-1]]).detach()
-        actor_loss = -(weights * (returns - self.entropy_coef * trajectory.log_probs)).sum(0).mean()
-        values = self.critic(self._policy_input(states[:-1].detach().flatten(0, 1))).reshape(horizon, batch)
-        critic_loss = 0.5 * (weights * (values - returns.detach()) ** 2).sum(0).mean()
-
+        random_state = self._random_state()
+        losses = self._behaviour_losses(observations)
+        finite_rows = losses[-1]
+        if not bool(finite_rows.all()):
+            dropped = int((~finite_rows).sum())
+            self.nonfinite_rows += dropped
+            if not self._warned_nonfinite_rows:
+                self._warned_nonfinite_rows = True
+                warnings.warn(
+                    f"ACHGNDreamer: {dropped} of {len(finite_rows)} imagined trajectories were not finite (a state, "
+                    "reward, termination or value); such rows are dropped from their update and counted "
+                    "(dreamer/nonfinite_rows)",
+                    stacklevel=2,
+                )
+            if finite_rows.any():
+                self._set_random_state(random_state)
+                losses = self._behaviour_losses(observations[finite_rows.to(observations.device)])
+        actor_loss, critic_loss, returns, finite_rows = losses
         self.actor.optimizer.zero_grad(set_to_none=True)
         self.critic.optimizer.zero_grad(set_to_none=True)
-        finite = bool(th.isfinite(actor_loss) and th.isfinite(critic_loss))
+        finite = bool(finite_rows.all() and th.isfinite(actor_loss) and th.isfinite(critic_loss))
         if finite:
             (actor_loss + critic_loss).backward()  # disjoint: the critic's loss sees detached states
             norms = [
@@ -264,17 +285,54 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
             "imagined_return": float(returns[0].detach().mean()),
         }
 
+    def _behaviour_losses(self, observations: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """``(actor_loss, critic_loss, returns (T, B), finite_rows (B,))`` of one imagination from ``observations``."""
+        with frozen(self.world_model, self.reward_head, self.termination_head):
+            trajectory = imagine(
+                self.world_model, observations, self._act, self.imagination_horizon, self._elite_generator
+            )
+            states, actions = trajectory.states, trajectory.actions
+            horizon, batch = actions.shape[:2]
+            # (T, B, ...) -> (T * B, ...) for the reward and termination functions, back to (T, B)
+            flat = (states[:-1].flatten(0, 1), actions.flatten(0, 1), states[1:].flatten(0, 1))
+            rewards = self._imagined_reward(*flat).float().reshape(horizon, batch)
+            continues = 1.0 - self._imagined_done(*flat).detach().float().reshape(horizon, batch)
+        next_values = self.critic_target(self._policy_input(states[1:].flatten(0, 1))).reshape(horizon, batch)
+        returns = lambda_returns(rewards, next_values, continues, self.gamma, self.return_lambda)  # (T, B)
+        # w_t = c_0 ... c_{t-1}: a step after a termination carries no weight
+        weights = th.cat([th.ones_like(continues[:1]), th.cumprod(continues, 0)[:-1]]).detach()
+        actor_loss = -(weights * (returns - self.entropy_coef * trajectory.log_probs)).sum(0).mean()
+        values = self.critic(self._policy_input(states[:-1].detach().flatten(0, 1))).reshape(horizon, batch)
+        critic_loss = 0.5 * (weights * (values - returns.detach()) ** 2).sum(0).mean()
+        # (T + 1, B, obs_dim) states and (T, B) terms -> (B,): the rows whose whole trajectory is finite
+        finite_rows = th.isfinite(states).all(-1).all(0)
+        for term in (rewards, continues, next_values, trajectory.log_probs, values):
+            finite_rows = finite_rows & th.isfinite(term).all(0)
+        return actor_loss, critic_loss, returns, finite_rows.detach()
+
+    def _random_state(self) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
+        """The random state an imagination draws from: torch's (the actor's noise; CUDA's on a GPU) and the elites'."""
+        cuda = th.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
+        return th.get_rng_state(), cuda, self._elite_generator.get_state()
+
+    def _set_random_state(self, state: tuple[th.Tensor, th.Tensor | None, th.Tensor]) -> None:
+        cpu, cuda, elites = state
+        th.set_rng_state(cpu)
+        if cuda is not None:
+            th.cuda.set_rng_state(cuda, self.device)
+        self._elite_generator.set_state(elites)
+
 
 def _check_learner_keywords(agent: DreamerLearner) -> None:
     """Refuse behaviour-learning keywords that would silently do something else than asked, naming the fix."""
     check_integers(
         {name: getattr(agent, name) for name in ("imagination_horizon", "target_update_interval", "batch_size")}, 1
     )
-    if not 0.0 <= agent.return_lambda <= 1.0:
+    if not (is_number(agent.return_lambda) and 0.0 <= agent.return_lambda <= 1.0):
         raise ValueError(f"return_lambda must be in [0, 1] (0: one-step targets), got {agent.return_lambda}")
-    if not 0.0 < agent.gamma <= 1.0:
+    if not (is_number(agent.gamma) and 0.0 < agent.gamma <= 1.0):
         raise ValueError(f"gamma must be in (0, 1], got {agent.gamma}")
-    if not agent.entropy_coef >= 0.0:
-        raise ValueError(f"entropy_coef must be at least 0, got {agent.entropy_coef}")
-    if not agent.max_grad_norm > 0.0:
-        raise ValueError(f"max_grad_norm must be positive, got {agent.max_grad_norm}")
+    if not (is_number(agent.entropy_coef) and math.isfinite(agent.entropy_coef) and agent.entropy_coef >= 0.0):
+        raise ValueError(f"entropy_coef must be a finite number of at least 0, got {agent.entropy_coef!r}")
+    # inf would clip nothing while looking like a bound
+    check_positive({"max_grad_norm": agent.max_grad_norm})

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,8 @@ class BranchingMixin:
     world_model: Any
     model_env: Any
     imagined_buffer: Any
+    nonfinite_rewards: int
+    _warned_nonfinite_rewards: bool
 
     def _imagination_policy(self, obs: th.Tensor) -> th.Tensor:
         """The current stochastic actor, on observations as the actor sees them (normalized under VecNormalize).
@@ -91,6 +94,7 @@ class BranchingMixin:
         """Refresh the imagined buffer with ``n_branches`` new branches, in chunks that bound the memory."""
         horizon = horizon_at(self.rollout_horizon, self.num_timesteps, self._current_progress_remaining)
         counts = {"kept": 0, "dropped": 0, "uncertain": 0}
+        nonfinite_rewards = 0
         spreads = []
         for start in range(0, n_branches, 10_000):
             rollout = self.imagine(min(10_000, n_branches - start), horizon)
@@ -98,6 +102,7 @@ class BranchingMixin:
             counts["kept"] += len(rollout)
             counts["dropped"] += rollout.dropped
             counts["uncertain"] += rollout.uncertain
+            nonfinite_rewards += rollout.nonfinite_rewards
             spreads.append(rollout.mean_disagreement)
         attempted = max(1, sum(counts.values()))
         stats = {
@@ -105,6 +110,17 @@ class BranchingMixin:
             "horizon": horizon, "dropped_fraction": counts["dropped"] / attempted,
             "uncertain_fraction": counts["uncertain"] / attempted, "imagined_buffer_size": self.imagined_buffer.size(),
         }  # fmt: skip
+        if nonfinite_rewards:  # a reward or termination source that returned NaN or inf (among the dropped)
+            self.nonfinite_rewards += nonfinite_rewards
+            stats["nonfinite_rewards"] = self.nonfinite_rewards
+            if not self._warned_nonfinite_rewards:
+                self._warned_nonfinite_rewards = True
+                warnings.warn(
+                    f"{type(self).__name__}: imagined rewards or terminations ({self.reward_source}, "
+                    f"{self.termination_source}) were not finite on {nonfinite_rewards} transitions; they are dropped "
+                    "and counted (dyna/nonfinite_rewards, within dyna/dropped_fraction)",
+                    stacklevel=2,
+                )
         if isinstance(self.world_model, WorldModelEnsemble):
             stats["disagreement"] = float(np.nanmean(spreads)) if counts["kept"] else math.nan
         self.last_imagination = stats

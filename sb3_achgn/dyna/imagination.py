@@ -34,8 +34,8 @@ class ImaginedRollout:
     """The transitions of one :meth:`ModelEnv.rollout`, flattened over branches and steps, and its counts.
 
     A transition is kept when its predicted next observation is finite, within ``clip_sigma`` of the real data
-    and (with ``max_disagreement``) the ensemble agrees on it; a branch ends at its first rejected transition or
-    its first termination.
+    and (with ``max_disagreement``) the ensemble agrees on it, and its reward and termination are finite; a branch
+    ends at its first rejected transition or its first termination.
     """
 
     observations: th.Tensor
@@ -51,11 +51,14 @@ class ImaginedRollout:
     n_branches: int
     """Branches started."""
     dropped: int
-    """Transitions rejected as not finite or out of bounds."""
+    """Transitions rejected as not finite (the prediction, its reward or its termination) or out of bounds."""
     uncertain: int
     """Transitions rejected because the ensemble disagreed beyond ``max_disagreement``."""
     mean_disagreement: float
     """The ensemble's mean disagreement over the kept transitions (nan for a single model)."""
+    nonfinite_rewards: int = 0
+    """Of the ``dropped``, transitions whose prediction was kept but whose reward or termination was not finite
+    (a learned head or a ``reward_fn`` that returned NaN or inf)."""
 
     def __len__(self) -> int:
         return len(self.observations)
@@ -125,7 +128,7 @@ class ModelEnv:
         obs = observations.to(self.world_model.obs_mean)
         alive = th.ones(len(obs), dtype=th.bool, device=obs.device)
         kept: list[tuple[th.Tensor, ...]] = []
-        dropped = uncertain = 0
+        dropped = uncertain = nonfinite_rewards = 0
         spreads: list[th.Tensor] = []
         for _ in range(horizon):
             action = policy(obs).to(obs)
@@ -144,6 +147,16 @@ class ModelEnv:
                 done = th.zeros_like(reward)
             else:
                 done = self.termination_fn(obs[keep], action[keep], next_obs[keep]).to(obs).reshape(-1)
+            # A NaN reward in the imagined buffer makes the agent's weights NaN: dropped with the predictions
+            finite = th.isfinite(reward) & th.isfinite(done)  # (n_keep,)
+            if not bool(finite.all()):
+                nonfinite_rewards += int((~finite).sum())
+                rows = keep.nonzero().squeeze(-1)  # (n_keep,): the branches that reward and done are of
+                keep = keep.clone()
+                keep[rows[~finite]] = False
+                reward, done = reward[finite], done[finite]
+                if not keep.any():
+                    break
             kept.append((obs[keep], action[keep], reward, next_obs[keep], done))
             if spread is not None:
                 spreads.append(spread[keep])
@@ -154,8 +167,9 @@ class ModelEnv:
             obs = th.where(alive.view(-1, *[1] * (obs.dim() - 1)), next_obs, obs)  # (B,) -> (B, 1, ...)
         columns = [th.cat(parts, 0) for parts in zip(*kept, strict=True)] if kept else self._empty(observations)
         return ImaginedRollout(
-            *columns, n_branches=len(observations), dropped=dropped, uncertain=uncertain,
+            *columns, n_branches=len(observations), dropped=dropped + nonfinite_rewards, uncertain=uncertain,
             mean_disagreement=float(th.cat(spreads).mean()) if spreads else float("nan"),
+            nonfinite_rewards=nonfinite_rewards,
         )  # fmt: skip
 
     def _empty(self, observations: th.Tensor) -> list[th.Tensor]:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_achgn.dyna.windows import longest_refit_window
 from sb3_achgn.envs.task_functions import WHOLE_RANGE_TASKS
 
 BRANCH_STARTS = ("replay", "whole_range")
@@ -76,6 +77,64 @@ def check_integers(values: dict[str, Any], least: int) -> None:
             raise ValueError(f"{name} must be an integer of at least {least}, got {value!r}")
 
 
+def is_number(value: Any) -> bool:
+    """A real number (int or float, numpy's too), not a bool."""
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+
+
+def check_positive(values: dict[str, Any], allow_none: bool = False) -> None:
+    """Refuse any of ``values`` (keyword -> value) that is not a finite number above 0 (or None, where allowed)."""
+    for name, value in values.items():
+        if value is None and allow_none:
+            continue
+        if not (is_number(value) and math.isfinite(value) and value > 0):
+            none = " (or None)" if allow_none else ""
+            raise ValueError(f"{name} must be a finite number above 0{none}, got {value!r}")
+
+
+def check_agent_keywords(agent: Any) -> None:
+    """Refuse the base agent's keywords that SB3 takes unchecked and that would not train as asked.
+
+    SB3's SAC (and sb3-contrib's CrossQ and TQC, the Dreamer's learner) accept ``batch_size=0`` (empty batches, NaN
+    losses), ``gradient_steps=0`` (no update, and here no refit), ``train_freq=0`` (``learn`` never ends),
+    ``target_update_interval=0`` (a division by zero at the first update) and non-finite rates.
+    """
+    check_integers({"batch_size": agent.batch_size, "buffer_size": agent.buffer_size}, 1)
+    check_integers({"learning_starts": agent.learning_starts}, 0)
+    steps = agent.gradient_steps
+    if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or not (steps >= 1 or steps == -1):
+        raise ValueError(
+            f"gradient_steps must be an integer of at least 1 (or -1: as many as environment steps collected), got "
+            f"{steps!r}; with 0 neither the world model nor the agent would ever be trained"
+        )
+    frequency = agent.train_freq[0] if isinstance(agent.train_freq, tuple) else agent.train_freq  # TrainFreq too
+    check_integers({"train_freq": frequency}, 1)
+    if not callable(agent.learning_rate):
+        check_positive({"learning_rate": agent.learning_rate})
+    if not (is_number(agent.gamma) and 0.0 <= agent.gamma <= 1.0):
+        raise ValueError(f"gamma must be in [0, 1], got {agent.gamma!r}")
+    if not (is_number(agent.tau) and 0.0 < agent.tau <= 1.0):
+        raise ValueError(f"tau must be in (0, 1] (0: the target networks would never move), got {agent.tau!r}")
+    for name in ("target_update_interval", "policy_delay", "n_steps"):  # SAC and TQC's, CrossQ's, SB3's n-step
+        if hasattr(agent, name):
+            check_integers({name: getattr(agent, name)}, 1)
+    coef = getattr(agent, "ent_coef", "auto")
+    if isinstance(coef, str):
+        start = coef[len("auto_") :] if coef.startswith("auto_") else None
+        if coef != "auto" and not (start is not None and _positive_text(start)):
+            raise ValueError(f"ent_coef must be 'auto', 'auto_<initial value>' or a number >= 0, got {coef!r}")
+    elif not (is_number(coef) and math.isfinite(coef) and coef >= 0):
+        raise ValueError(f"ent_coef must be 'auto', 'auto_<initial value>' or a number >= 0, got {coef!r}")
+
+
+def _positive_text(text: str) -> bool:
+    try:
+        value = float(text)
+    except ValueError:
+        return False
+    return math.isfinite(value) and value > 0
+
+
 def check_model_keywords(agent: Any) -> None:
     """Refuse a model-based agent's world-model keywords that would silently do something else than asked."""
     check_integers(
@@ -83,11 +142,14 @@ def check_model_keywords(agent: Any) -> None:
             "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
             "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
             "model_eval_every": agent.model_eval_every, "model_max_windows": agent.model_max_windows,
-            "ensemble_size": agent.ensemble_size,
+            "ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites,
         },
         1,
     )  # fmt: skip
     check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
+    if agent.model_min_window is not None:
+        check_integers({"model_min_window": agent.model_min_window}, 1)
+    check_positive({"model_learning_rate": agent.model_learning_rate}, allow_none=True)
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
     if agent.pixel_model and agent.ensemble_size > 1:
@@ -100,7 +162,7 @@ def check_model_keywords(agent: Any) -> None:
             f"an ensemble is built from a registered world model name, not the class {agent.world_model_name}: "
             "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
         )
-    if not 0.0 < agent.model_holdout_fraction < 1.0:
+    if not (is_number(agent.model_holdout_fraction) and 0.0 < agent.model_holdout_fraction < 1.0):
         raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
 
 
@@ -113,11 +175,11 @@ def check_dyna_keywords(agent: Any) -> None:
         },
         1,
     )  # fmt: skip
-    if not 0.0 <= agent.real_ratio <= 1.0:
+    if not (is_number(agent.real_ratio) and 0.0 <= agent.real_ratio <= 1.0):
         raise ValueError(f"real_ratio must be in [0, 1], got {agent.real_ratio}")
-    if not (isinstance(agent.clip_sigma, int | float) and agent.clip_sigma > 0 and math.isfinite(agent.clip_sigma)):
+    if not (is_number(agent.clip_sigma) and agent.clip_sigma > 0 and math.isfinite(agent.clip_sigma)):
         raise ValueError(f"clip_sigma must be a positive number of standard deviations, got {agent.clip_sigma!r}")
-    if agent.max_disagreement is not None and not agent.max_disagreement > 0:
+    if agent.max_disagreement is not None and not (is_number(agent.max_disagreement) and agent.max_disagreement > 0):
         raise ValueError(f"max_disagreement must be positive (or None: never stop), got {agent.max_disagreement}")
     check_horizon_schedule(agent.rollout_horizon)
     starts = agent.branch_starts
@@ -127,8 +189,29 @@ def check_dyna_keywords(agent: Any) -> None:
             f"function (n, rng) -> (n, *obs_shape) raw observations, got {starts!r}"
         )
     fraction = agent.branch_starts_fraction
-    if isinstance(fraction, bool) or not isinstance(fraction, int | float) or not 0.0 < fraction <= 1.0:
+    if not (is_number(fraction) and 0.0 < fraction <= 1.0):
         raise ValueError(
             f"branch_starts_fraction must be in (0, 1]: the share of branches that start at branch_starts' states "
             f"rather than replay states; got {fraction!r}"
+        )
+
+
+def check_model_window(agent: Any, max_episode_steps: int | None) -> None:
+    """Refuse a ``model_window`` that no refit could ever cut: longer than the env's episodes, or than the replay
+    buffer can hold beside its held-out part (the world model would never be trained, the agent its base alone)."""
+    if max_episode_steps is not None and agent.model_window > max_episode_steps:
+        raise ValueError(
+            f"model_window={agent.model_window} is longer than the env's episodes (max_episode_steps="
+            f"{max_episode_steps}): no window can be cut from the replay buffer, and the world model would never be "
+            f"trained; pass model_window <= {max_episode_steps}"
+        )
+    buffer = agent.replay_buffer
+    n_stored = buffer.buffer_size - (1 if buffer.optimize_memory_usage else 0)  # per env column
+    longest = longest_refit_window(n_stored, buffer.n_envs, agent.model_holdout_fraction)
+    if agent.model_window > longest:
+        raise ValueError(
+            f"model_window={agent.model_window} cannot be cut from a replay buffer of buffer_size={agent.buffer_size} "
+            f"({n_stored} transitions per env) with model_holdout_fraction={agent.model_holdout_fraction}: a refit "
+            f"needs training windows before the held-out part and 2 held-out windows in it, which fit {longest} steps "
+            f"at most; pass model_window <= {longest}, or a larger buffer_size"
         )

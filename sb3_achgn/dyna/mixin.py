@@ -41,7 +41,8 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
     closed form or a learned head: :class:`~sb3_achgn.dyna.model_based.WorldModelMixin`). Imagined states that are
     not finite, beyond ``clip_sigma`` standard deviations of the real observations, or (with ``max_disagreement``)
     where the ensemble disagrees, end their branch and are counted (``dyna/dropped_fraction``,
-    ``dyna/uncertain_fraction``); nothing is clipped.
+    ``dyna/uncertain_fraction``); nothing is clipped. So do transitions whose imagined reward or termination is not
+    finite (a learned head or a ``reward_fn`` returning NaN): among the dropped, and ``dyna/nonfinite_rewards``.
 
     Deviations from MBPO: the agent's entropy target and critics are its own (SB3's ``target_entropy`` and
     ``policy_kwargs``); rollouts are refreshed every ``rollout_freq`` steps rather than every step; the held-out
@@ -99,9 +100,16 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         self.imagined_buffer_steps, self.real_ratio, self.clip_sigma = imagined_buffer_steps, real_ratio, clip_sigma
         check_dyna_keywords(self)
         self._last_rollout = 0
+        self.nonfinite_rewards = 0
+        """Imagined transitions dropped as their reward or termination was not finite (``dyna/nonfinite_rewards``)."""
+        self._warned_nonfinite_rewards = False
         self.last_imagination: dict[str, float] = {}
         """The latest imagination refresh's counts, as logged under ``dyna/``."""
         super().__init__(policy, env, **kwargs)
+
+    def _check_keywords(self) -> None:
+        super()._check_keywords()
+        check_dyna_keywords(self)
 
     def _setup_model(self) -> None:
         super()._setup_model()  # the agent's, then the world model's (WorldModelMixin)

@@ -4,7 +4,9 @@ terminations of imagined transitions.
 :class:`WorldModelMixin` is put before an SB3 off-policy agent's class. The Dyna agents
 (:class:`sb3_achgn.dyna.mixin.DynaMixin`: imagined transitions in the agent's batches) and the Dreamer
 (:class:`sb3_achgn.dreamer.ACHGNDreamer`: the actor trained through the model) both stand on it, so the world model
-is built, refit, saved and loaded (:class:`~sb3_achgn.dyna.archive.DynaArchiveMixin`) the same way in each.
+is built, refit, saved and loaded (:class:`~sb3_achgn.dyna.archive.DynaArchiveMixin`) the same way in each, and
+imagined rewards and terminations come from the same sources (:class:`~sb3_achgn.dyna.rewards.ImaginedRewardsMixin`);
+the refits are :class:`~sb3_achgn.dyna.refits.RefitMixin`'s.
 """
 
 from __future__ import annotations
@@ -16,44 +18,40 @@ from typing import Any, TypeVar
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import MaybeCallback
-from torch.nn import functional as F
 
-from sb3_achgn.data.dataset import Windows
 from sb3_achgn.dyna.archive import DynaArchiveMixin
 from sb3_achgn.dyna.imagination import RewardHead, TerminationHead, TransitionFn
-from sb3_achgn.dyna.keywords import check_model_keywords
-from sb3_achgn.dyna.pixels import stack_latents
-from sb3_achgn.dyna.windows import sample_refit_windows
+from sb3_achgn.dyna.keywords import check_agent_keywords, check_model_keywords, check_model_window
+from sb3_achgn.dyna.refits import RefitMixin
+from sb3_achgn.dyna.rewards import ImaginedRewardsMixin
 from sb3_achgn.envs.registration import resolve_env_id
-from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
-from sb3_achgn.envs.task_functions import task_functions
+from sb3_achgn.envs.systems import SYSTEMS, PhysicsSpec, get_physics_spec
+from sb3_achgn.envs.task_functions import TASK_FUNCTIONS, task_functions
 from sb3_achgn.world_models import (
     RefitResult,
-    TrainingDivergedError,
     WorldModel,
     WorldModelEnsemble,
     WorldModelTrainer,
+    WorldModelUnavailableError,
     check_pixel_spaces,
     check_spaces,
     make_world_model,
 )
 from sb3_achgn.world_models.convolutions import CHANNELS
-from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model, stack_windows
+from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model
 from sb3_achgn.world_models.registry import (
     DEFAULT_WITHOUT_COORDINATES,
+    WORLD_MODELS,
     default_world_model,
     task_coordinates,
     world_model_class,
 )
 
 SelfAgent = TypeVar("SelfAgent", bound="WorldModelMixin")
-MODEL_MAX_HOLDOUT = 1000
-"""The most held-out windows of a refit (MBPO holds out at most 5000 transitions)."""
 
 
-class WorldModelMixin(DynaArchiveMixin):
+class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
     """A world model for an SB3 off-policy agent: built from the env, refit on the replay buffer, saved with it.
 
     Put it (or a mixin built on it) before the agent's class. The world model (AC-HGN by default; an ensemble of
@@ -80,7 +78,13 @@ class WorldModelMixin(DynaArchiveMixin):
     :param model_gradient_steps: the most world-model gradient steps of one refit (it stops early on the held-out
         windows after ``model_patience`` checks without improvement, every ``model_eval_every`` steps).
     :param model_batch_size: windows per world-model gradient step (per member).
-    :param model_window: steps per training window (the unroll trained through).
+    :param model_window: steps per training window (the unroll trained through). It must fit in the env's episodes
+        (``max_episode_steps``) and in the replay buffer beside the held-out part, else construction fails.
+    :param model_min_window: where no window of ``model_window`` steps could be cut for ``model_train_freq`` steps
+        (early episodes shorter than it), a refit cuts the longest windows it can, down to this many steps; None:
+        none shorter, the refit waits. A refit that cannot cut windows is skipped, warned about once and counted
+        (``world_model/refits_skipped``); after ``MAX_SKIPPED_REFIT_FREQS`` (10) ``model_train_freq`` of steps
+        without a refit, ``learn`` raises :class:`NoRefitError`.
     :param model_learning_starts: environment steps before the first refit.
     :param model_learning_rate: world-model learning rate (None: the model's recommended one).
     :param model_patience: held-out checks without improvement before a refit stops (0: never early).
@@ -105,6 +109,7 @@ class WorldModelMixin(DynaArchiveMixin):
         model_gradient_steps: int = 500,
         model_batch_size: int = 64,
         model_window: int = 4,
+        model_min_window: int | None = None,
         model_learning_starts: int = 250,
         model_learning_rate: float | None = None,
         model_patience: int = 5,
@@ -132,12 +137,19 @@ class WorldModelMixin(DynaArchiveMixin):
         self.ensemble_size, self.n_elites = ensemble_size, n_elites
         self.model_train_freq, self.model_gradient_steps = model_train_freq, model_gradient_steps
         self.model_batch_size, self.model_window = model_batch_size, model_window
+        self.model_min_window = model_min_window
         self.model_learning_starts, self.model_learning_rate = model_learning_starts, model_learning_rate
         self.model_patience, self.model_eval_every = model_patience, model_eval_every
         self.model_holdout_fraction, self.model_max_windows = model_holdout_fraction, model_max_windows
         self.reward_fn, self.termination_fn = reward_fn, termination_fn
-        check_model_keywords(self)
+        check_model_keywords(self)  # before the env's and the base agent's set-up; all keywords: _setup_model
         self.world_model_failures = 0
+        self.refits_skipped = 0
+        """Refit attempts that found no windows to cut (``world_model/refits_skipped``)."""
+        self._skipping_since: int | None = None  # the step of the first skipped attempt since the last refit
+        self.refit_window: int | None = None
+        """The window of the latest refit: ``model_window``, or shorter down to ``model_min_window``."""
+        self._warned_skipped_refit = self._warned_short_window = False  # each warning is given once
         self._last_model_train: int | None = None  # no refit yet: the first is due at model_learning_starts
         self._seen_termination = False
         self.last_refit: RefitResult | None = None
@@ -219,17 +231,45 @@ class WorldModelMixin(DynaArchiveMixin):
     def _world_model_spec(self, spec: PhysicsSpec | None) -> PhysicsSpec | None:
         """The spec the world model is built with: the system's; on a Gymnasium task, its coordinates
         (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a spec (the LNN, ``achgn_mech``),
-        else None."""
-        if spec is not None or self._task is None:  # a system, or frames (no task functions)
+        else None. A model that needs one where the env gives none is refused with this agent's fix."""
+        if spec is not None or self.pixel_model:  # a system, or frames (the pixel models take the system's spec)
             return spec
         if self.world_model_class is not None:
             cls, preset = self.world_model_class, {}
         else:
             cls, preset = world_model_class(self.world_model_name)
-        return task_coordinates(cls, self._task.env_id, {**preset, **self.world_model_kwargs})
+        params = {**preset, **self.world_model_kwargs}
+        found = task_coordinates(cls, self._task.env_id, params) if self._task is not None else None
+        if found is None and cls.needs_spec(params):
+            tasks = ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
+            others = ", ".join(repr(n) for n, (c, p) in WORLD_MODELS.items() if not c.needs_spec(p))
+            raise WorldModelUnavailableError(
+                f"{type(self).__name__}(world_model={self.world_model_name!r}) needs the system's generalized "
+                f"coordinates, actuated coordinates and action scale (a PhysicsSpec), which "
+                f"{self._model_setting['env_id'] or 'this env'} does not give. Pass an env that does: one of the "
+                f"seven systems ({', '.join(SYSTEMS)}, e.g. env='pendulum') or {tasks}; or a world model that runs "
+                f"on any env: world_model= one of {others}."
+            )
+        return found
+
+    def _check_keywords(self) -> None:
+        """Every keyword check, at construction and in ``load`` (whose keyword overrides come in unchecked):
+        the world model's and the base agent's; the Dyna and the Dreamer add theirs."""
+        check_model_keywords(self)
+        check_agent_keywords(self)
+
+    def _max_episode_steps(self) -> int | None:
+        """The env's episode limit (its ``TimeLimit``, else its spec's ``max_episode_steps``), None if it has none."""
+        limit = self._env_attr("_max_episode_steps")
+        if limit is None:
+            limit = getattr(self._env_attr("spec"), "max_episode_steps", None)
+        return int(limit) if limit is not None else None
 
     def _setup_model(self) -> None:
+        self._check_keywords()
         super()._setup_model()
+        if self.env is not None:  # else (`load` without an env) at `learn`, once there is one
+            check_model_window(self, self._max_episode_steps())
         obs_dim, act_dim = self._check_agent_spaces(self.observation_space, self.action_space)
         if self._model_setting is None:  # a new agent; `load` restores the saved setting before calling this
             self._model_setting = self._read_model_setting(obs_dim, act_dim)
@@ -273,24 +313,6 @@ class WorldModelMixin(DynaArchiveMixin):
                 f"imagined rewards from {self.reward_source}"
             )
 
-    @property
-    def termination_source(self) -> str:
-        """Where imagined terminations come from: ``termination_fn``, ``closed_form``, ``learned`` or ``never``."""
-        if self.termination_fn is not None:
-            return "termination_fn"
-        if self._task is not None:
-            return "closed_form"
-        return "learned" if self._seen_termination else "never"
-
-    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
-                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip
-        # One look at each new transition (not a rescan of the buffer): a done that is not a timeout terminates.
-        if not self._seen_termination:
-            self._seen_termination = any(
-                done and not info.get("TimeLimit.truncated", False) for done, info in zip(dones, infos, strict=True)
-            )
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-
     def learn(
         self: SelfAgent,
         total_timesteps: int,
@@ -301,114 +323,10 @@ class WorldModelMixin(DynaArchiveMixin):
         progress_bar: bool = False,
     ) -> SelfAgent:
         """The base agent's ``learn``; TensorBoard runs are named after the class unless ``tb_log_name`` is given."""
+        if self.env is not None:  # an env given to `load` or `set_env` since construction
+            check_model_window(self, self._max_episode_steps())
         return super().learn(  # type: ignore[misc]
             total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
             tb_log_name=tb_log_name or type(self).__name__,
             reset_num_timesteps=reset_num_timesteps, progress_bar=progress_bar,
         )  # fmt: skip
-
-    # -- the world model's training ------------------------------------------------------------------------------
-    def _refit_due(self) -> bool:
-        """Whether a refit is due now: past ``model_learning_starts`` and ``model_train_freq`` after the last."""
-        last = self._last_model_train
-        return self.num_timesteps >= self.model_learning_starts and (
-            last is None or self.num_timesteps - last >= self.model_train_freq
-        )
-
-    def _refit(self, max_steps: int | None = None) -> bool:
-        """Refit the world model (and the heads) on replay windows, early-stopped on the newest, held out.
-
-        False where the buffer holds too few windows yet (tried again at the next step); True once a refit ran,
-        even one that diverged (the next waits ``model_train_freq`` steps rather than failing at every step).
-        ``max_steps``: this refit's step cap (None: ``model_gradient_steps``).
-        """
-        try:
-            train, holdout = self.refit_windows(self._model_rng)
-        except ValueError:
-            return False  # too little data yet
-        try:
-            result = self.world_model_trainer.refit(train, max_steps=max_steps, holdout=holdout)
-        except TrainingDivergedError as error:
-            # The trainer restored this refit's best state (its starting one, if nothing was better).
-            self.world_model_failures += 1
-            self.logger.record("world_model/diverged", self.world_model_failures)
-            if self.verbose:
-                print(f"{type(self).__name__}: world-model refit diverged, keeping the state it started from ({error})")
-            return True
-        self.last_refit = result  # from now on the model is used
-        self._train_heads(result.steps)
-        history = [entry for entry in result.history if len(entry) > 2]  # the entries with training metrics
-        for key in sorted({key for entry in history for key in entry} - {"step", "val_mae"}):
-            values = [entry[key] for entry in history if key in entry]
-            self.logger.record(f"world_model/{key}", float(np.mean(values)))  # the mean over the refit
-        self.logger.record("world_model/holdout_mae", result.best_val_mae)
-        self.logger.record("world_model/holdout_mae_before", result.initial_val_mae)
-        self.logger.record("world_model/refit_steps", result.steps)
-        self.logger.record("world_model/refit_seconds", result.wall_clock_s)
-        self.logger.record("world_model/nonfinite_steps", self.world_model_trainer.nonfinite_steps)
-        return True
-
-    def refit_windows(self, rng: np.random.Generator) -> tuple[Windows, Windows]:
-        """A refit's ``(train, holdout)`` windows cut from the replay buffer (:func:`sample_refit_windows`)."""
-        train, holdout = sample_refit_windows(
-            self.replay_buffer, self.model_window, self.model_max_windows, self.model_holdout_fraction,
-            max_holdout=MODEL_MAX_HOLDOUT, rng=rng,
-        )  # fmt: skip
-        return self.model_windows(train), self.model_windows(holdout)
-
-    def model_windows(self, windows: Windows) -> Windows:
-        """Windows cut from the replay buffer as the world model reads them: unchanged for a state model; for a
-        pixel model, frame stacks to its frame windows (:func:`~sb3_achgn.world_models.pixels.stack_windows`)."""
-        if self.pixel_model:
-            return stack_windows(windows, self.world_model.n_encoder_frames)
-        return windows
-
-    def _train_heads(self, steps: int) -> None:
-        """The learned reward and termination heads on real transitions, where they are used."""
-        learn_reward, learn_done = self.reward_source == "learned", self.termination_source == "learned"
-        if not (learn_reward or learn_done):
-            return
-        for _ in range(max(1, steps)):
-            # Raw (unnormalized) transitions, as the world model sees them; dones exclude timeouts.
-            batch = self.replay_buffer.sample(256)
-            obs, act, next_obs = batch.observations.float(), batch.actions.float(), batch.next_observations.float()
-            if self.pixel_model:  # (256, 3k, S, S) stacks -> (256, 2n) latent states
-                obs, next_obs = stack_latents(self.world_model, obs), stack_latents(self.world_model, next_obs)
-            loss = th.zeros((), device=self.device)
-            if learn_reward:
-                loss = loss + F.mse_loss(self.reward_head(obs, act, next_obs), batch.rewards.flatten().float())
-            if learn_done:
-                logits = self.termination_head(next_obs)
-                loss = loss + F.binary_cross_entropy_with_logits(logits, batch.dones.flatten().float())
-            self.heads_optimizer.zero_grad()
-            loss.backward()
-            self.heads_optimizer.step()
-
-    # -- imagined rewards and terminations -----------------------------------------------------------------------
-    def _to_env_action(self, action: th.Tensor) -> th.Tensor:
-        """Actions in [-1, 1] (the buffer's) to the env's units, in torch (``policy.unscale_action``)."""
-        low = th.as_tensor(self.action_space.low, dtype=action.dtype, device=action.device)
-        high = th.as_tensor(self.action_space.high, dtype=action.dtype, device=action.device)
-        return low + 0.5 * (action + 1.0) * (high - low)
-
-    def _imagined_reward(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        if self.reward_source == "learned":
-            if self.pixel_model:
-                obs, next_obs = stack_latents(self.world_model, obs), stack_latents(self.world_model, next_obs)
-            return self.reward_head(obs.float(), action.float(), next_obs.float())
-        env_action = self._to_env_action(action)
-        if self.reward_source == "env":
-            return self._physics_spec.reward(obs.double(), env_action.double(), next_obs.double()).float()
-        reward_fn = self.reward_fn if self.reward_source == "reward_fn" else self._task.reward
-        return th.as_tensor(reward_fn(obs, env_action, next_obs), dtype=th.float32)
-
-    def _imagined_done(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-        source = self.termination_source
-        if source in ("termination_fn", "closed_form"):
-            function = self.termination_fn if source == "termination_fn" else self._task.termination
-            return th.as_tensor(function(obs, self._to_env_action(action), next_obs), dtype=th.float32)
-        if source == "learned":
-            if self.pixel_model:
-                next_obs = stack_latents(self.world_model, next_obs)
-            return (self.termination_head(next_obs.float()) > 0).float()
-        return th.zeros(len(obs), device=obs.device)

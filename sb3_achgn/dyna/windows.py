@@ -15,6 +15,11 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from sb3_achgn.data.dataset import Windows
 
 
+class NoWindowsError(ValueError):
+    """The replay buffer holds no (or too few) windows of the steps asked for: too little data yet, or episodes
+    shorter than the window."""
+
+
 def _time_order(buffer: ReplayBuffer) -> np.ndarray:
     """Buffer indices from the oldest stored transition to the newest, ``(n_stored,)``."""
     if buffer.full:
@@ -52,7 +57,7 @@ def sample_buffer_windows(buffer: ReplayBuffer, n: int, steps: int, rng: np.rand
     """``n`` windows of ``steps`` steps, uniformly among the valid starts (with replacement)."""
     ages, envs = valid_window_starts(buffer, steps)
     if len(ages) == 0:
-        raise ValueError(
+        raise NoWindowsError(
             f"the replay buffer holds no window of {steps} consecutive steps within one episode yet; "
             "collect more steps first (model_learning_starts) or use a shorter model_window"
         )
@@ -102,10 +107,68 @@ def sample_refit_windows(
     held = np.nonzero(ages >= cut)[0]
     kept = np.nonzero(ages + steps <= cut)[0]  # a training window ends before the held-out part begins
     if len(held) < 2 or len(kept) == 0:
-        raise ValueError(
+        raise NoWindowsError(
             f"the replay buffer holds {len(kept)} training and {len(held)} held-out windows of {steps} steps; "
             "collect more steps first (model_learning_starts) or use a shorter model_window"
         )
     held = rng.choice(held, size=min(len(held), max_holdout), replace=False)
     kept = rng.choice(kept, size=min(len(kept), max_windows), replace=False)
     return _gather(buffer, ages[kept], envs[kept], steps), _gather(buffer, ages[held], envs[held], steps)
+
+
+def longest_refit_window(n_stored: int, n_envs: int, holdout_fraction: float) -> int:
+    """The longest window a refit can ever cut from a full buffer of ``n_stored`` transitions per env column (0:
+    none), with no episode end anywhere: a training window must end before the newest ``holdout_fraction`` of the
+    buffer begins, and at least 2 held-out windows must start within it (:func:`sample_refit_windows`)."""
+    cut = int(n_stored * (1.0 - holdout_fraction))
+    # A training window of s steps ends by the cut: s <= cut. The held-out starts are [cut, n_stored - s] in each
+    # column, n_envs * (n_stored - s - cut + 1) of them, and at least 2 are needed.
+    held_starts_needed = 2 if n_envs == 1 else 1
+    return max(0, min(cut, n_stored - cut + 1 - held_starts_needed))
+
+
+def longest_episode(buffer: ReplayBuffer) -> int:
+    """The most consecutive stored transitions of one env column within one episode (a window of at most this many
+    steps can be cut; the write head of a full buffer splits a run as an episode end does)."""
+    order = _time_order(buffer)
+    if len(order) == 0:
+        return 0
+    ends = buffer.dones[order] > 0.5  # (n_stored, n_envs), in time order
+    longest = 0
+    for column in ends.T:
+        # a run ends at each episode end (inclusive) and at the newest transition
+        stops = np.flatnonzero(np.append(column[:-1], True))
+        lengths = np.diff(np.concatenate([[-1], stops]))
+        longest = max(longest, int(lengths.max()))
+    return longest
+
+
+def cut_refit_windows(
+    buffer: ReplayBuffer,
+    steps: int,
+    min_steps: int | None,
+    max_windows: int,
+    holdout_fraction: float,
+    max_holdout: int,
+    rng: np.random.Generator,
+) -> tuple[Windows, Windows, int]:
+    """:func:`sample_refit_windows` of ``steps`` steps, else (with ``min_steps``) of the longest length the buffer
+    gives, down to ``min_steps``: at most the longest episode's. Returns ``(train, holdout, steps used)``; raises
+    :class:`NoWindowsError` where none can be cut.
+
+    A length that cannot be cut draws nothing from ``rng``: where ``steps`` can be cut, the windows are those of
+    :func:`sample_refit_windows` alone.
+    """
+    lengths = [steps]
+    if min_steps is not None and min_steps < steps:
+        lengths += list(range(min(longest_episode(buffer), steps - 1), min_steps - 1, -1))
+    first_error = None
+    for length in lengths:
+        try:
+            train, holdout = sample_refit_windows(buffer, length, max_windows, holdout_fraction, max_holdout, rng)
+        except NoWindowsError as error:
+            first_error = first_error or error
+            continue
+        return train, holdout, length
+    shorter = f", nor of {min_steps} steps or more" if min_steps is not None and min_steps < steps else ""
+    raise NoWindowsError(f"{first_error}{shorter}")

@@ -19,10 +19,17 @@ def check_spaces(observation_space: gym.Space, action_space: gym.Space) -> tuple
         raise UnsupportedSpaceError(
             f"{type(action_space).__name__} action spaces are not supported: the world models take {SUPPORTED}."
         )
-    if not isinstance(observation_space, gym.spaces.Box):
+    if isinstance(observation_space, gym.spaces.Dict | gym.spaces.Tuple):
         raise UnsupportedSpaceError(
             f"{type(observation_space).__name__} observation spaces are not supported: the world models take "
-            f"{SUPPORTED}. Flatten Dict observations with gymnasium.wrappers.FlattenObservation."
+            f"{SUPPORTED}. Flatten them into one Box with gymnasium.wrappers.FlattenObservation."
+        )
+    if not isinstance(observation_space, gym.spaces.Box):
+        # Discrete, MultiDiscrete, MultiBinary, ...: labels, not a state that evolves continuously
+        raise UnsupportedSpaceError(
+            f"{type(observation_space).__name__} observation spaces are not supported: the world models take "
+            f"{SUPPORTED}, and a {type(observation_space).__name__} observation is a label, not a state whose "
+            "dynamics they could learn. Use a model-free agent (stable_baselines3's PPO or DQN) on such a task."
         )
     if len(observation_space.shape) != 1 or np.issubdtype(observation_space.dtype, np.integer):
         raise UnsupportedSpaceError(
