@@ -133,10 +133,13 @@ def test_save_load_predicts_the_same_and_keeps_learning(tmp_path):
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     for a, b in zip(model.world_model.state_dict().values(), loaded.world_model.state_dict().values(), strict=True):
         th.testing.assert_close(a, b, rtol=0, atol=0)  # weights, normalization and GECO state
-    before = parameters(loaded.world_model)
+    steps = loaded.world_model_trainer.total_steps
+    actor = parameters(loaded.actor)
     loaded.learn(300, reset_num_timesteps=False)
-    assert loaded.num_timesteps == 600
-    assert any(not th.equal(a, b) for a, b in zip(before, loaded.world_model.parameters(), strict=True))
+    assert loaded.num_timesteps == 600 and loaded._last_model_train == 600  # refits at 400, 500 and 600
+    # Each refit trained (early-stopped refits may keep the weights they started from, as the uninterrupted agent's)
+    assert loaded.world_model_trainer.total_steps == steps + 3 * 30
+    assert any(not th.equal(a, b) for a, b in zip(actor, loaded.actor.parameters(), strict=True))
     with pytest.raises(WorldModelMismatchError, match="world model 'achgn', not 'dnn'"):
         ACHGNDyna.load(tmp_path / "agent", world_model="dnn")
 

@@ -123,6 +123,32 @@ class WorldModelTrainer:
         """Whether ``fit`` and ``refit`` draw a progress bar: ``progress_bar``, or where it is None, a terminal's."""
         return show_progress() if self.config.progress_bar is None else self.config.progress_bar
 
+    def state_dict(self) -> dict[str, Any]:
+        """What makes the trainer's next ``refit`` the one it would have made, beside the model's own state: the
+        optimizer, whether the normalization is set (a ``refit`` sets it only the first time), the random generator
+        of splits, bootstraps and batches, and the counters (the snapshot schedule among them)."""
+        return {
+            "optimizer": self.optimizer.state_dict(), "normalization_fitted": self._normalization_fitted,
+            "rng": self._rng.bit_generator.state, "nonfinite_steps": self.nonfinite_steps,
+            "total_steps": self.total_steps, "good_steps": self._good_steps,
+            "consecutive_failures": self._consecutive_failures,
+        }  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """The inverse of :meth:`state_dict`, on a trainer of the model whose state was saved with it (load the
+        model's state first); entries ``state`` lacks keep their values. The last good snapshot becomes the current
+        state, which it is between refits."""
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(state["optimizer"])
+        if "rng" in state:
+            self._rng.bit_generator.state = state["rng"]
+        self._normalization_fitted = bool(state.get("normalization_fitted", self._normalization_fitted))
+        self.nonfinite_steps = int(state.get("nonfinite_steps", self.nonfinite_steps))
+        self.total_steps = int(state.get("total_steps", self.total_steps))
+        self._good_steps = int(state.get("good_steps", self._good_steps))
+        self._consecutive_failures = int(state.get("consecutive_failures", self._consecutive_failures))
+        self._snapshot = self._state()
+
     def _state(self) -> dict[str, Any]:
         return copy.deepcopy({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()})
 
