@@ -89,8 +89,34 @@ def test_algorithm_specs_and_bad_names():
         rl.parse_algo("ppo")
     with pytest.raises(ValueError, match="'horizon': write KEY=VALUE"):
         rl.parse_algo("achgn[horizon]")
-    with pytest.raises(UnknownEnvironmentError):
+    with pytest.raises(SystemExit) as exit_info:  # argparse's usage error, before any run
         rl.main(["--preset", "smoke", "--systems", "pendulumm", "--report-only"])
+    assert exit_info.value.code == 2
+    with pytest.raises(UnknownEnvironmentError):
+        parse("--systems", "pendulumm")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--threshold", "nosuch=3"], "--threshold names 'nosuch', which is not among the systems pendulum"),
+        (["--timesteps", "-5"], "argument --timesteps: -5 is below 1"),
+        (["--timesteps", "0"], "argument --timesteps: 0 is below 1"),
+        (["--seeds", "a"], "--seeds takes comma-separated integers, e.g. --seeds 0,1,2; got 'a'"),
+        (["--jobs", "0"], "argument --jobs: 0 is below 1"),
+        (["--eval-freq", "many"], "argument --eval-freq: 'many' is not an integer"),
+        (["--output", "FILE/runs"], "--output: FILE/runs cannot be made: FILE is a file"),
+    ],
+)
+def test_bad_arguments_are_usage_errors(argv, message, tmp_path, capsys):
+    (tmp_path / "FILE").write_text("")
+    argv = [item.replace("FILE", str(tmp_path / "FILE")) for item in argv]
+    with pytest.raises(SystemExit) as exit_info:
+        rl.main(["--preset", "smoke", "--output", str(tmp_path / "out"), *argv])
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err
+    assert message.replace("FILE", str(tmp_path / "FILE")) in error and "Traceback" not in error
+    assert not (tmp_path / "out").exists()  # nothing ran, nothing was written
 
 
 def parse(*argv):

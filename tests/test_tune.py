@@ -383,6 +383,11 @@ def test_every_preset_field_is_a_flag_with_help(objective: str, capsys: pytest.C
         (["--gradient-steps", "many"], "argument --gradient-steps: invalid int value: 'many'"),
         (["--objective", "return", "--val-windows", "5"], "unrecognized arguments: --val-windows 5"),
         (["--constraints", "poison"], "Unknown constraint(s) poison"),
+        (["--preset", "smoke", "--gradient-steps", "0"], "Preset field gradient_steps must be above 0, got 0"),
+        (["--preset", "smoke", "--gradient-steps", "-1"], "Preset field gradient_steps must be above 0, got -1"),
+        (["--preset", "smoke", "--val-fraction", "1.5"], "Preset field val_fraction must be in (0, 1), got 1.5"),
+        (["--objective", "return", "--preset", "smoke", "--gradient-steps", "0"], "gradient_steps must be above 0"),
+        (["--n-trials", "0"], "argument --n-trials: 0 is below 1"),
     ],
 )
 def test_bad_arguments_give_clear_errors(
@@ -393,6 +398,18 @@ def test_bad_arguments_give_clear_errors(
     assert exit_info.value.code == 2
     error = capsys.readouterr().err
     assert message in error and "Traceback" not in error
+
+
+def test_a_run_whose_every_trial_failed_exits_with_an_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+):
+    def fail(self, trial):
+        raise RuntimeError("no data today")
+
+    monkeypatch.setattr(objectives_module.MAEObjective, "__call__", fail)
+    with pytest.raises(SystemExit, match=r"every trial of this run failed \(2\); the first: RuntimeError: no data"):
+        main([*TINY, "--n-trials", "2", "--output", str(tmp_path), "--no-progress"])
+    assert states(load(str(tmp_path / "study.log"), "pendulum-mae")) == {TrialState.FAIL: 2}
 
 
 def test_preset_overrides_from_python_are_checked():

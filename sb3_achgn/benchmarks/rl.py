@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from contextlib import closing
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -81,7 +82,7 @@ from sb3_achgn.benchmarks.rl_report import (
 from sb3_achgn.benchmarks.rl_runs import Run, check_finished_run, read_run, read_runs, run_one, run_one_star
 from sb3_achgn.benchmarks.rl_workers import run_in_processes
 from sb3_achgn.envs.registration import resolve_env_id
-from sb3_achgn.utils.cli import parse_assignments
+from sb3_achgn.utils.cli import check_writable_folder, nonnegative_int, parse_assignments, positive_int
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 
@@ -108,18 +109,21 @@ def build_parser() -> argparse.ArgumentParser:
         "crossq:<model>, tqc:<model>, dreamer:<model> (ACHGNDreamer), each optionally name[key=value,...]",
     )  # fmt: skip
     parser.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
-    parser.add_argument("--timesteps", type=int, help="steps per run on every system (replaces per-system budgets)")
+    parser.add_argument(
+        "--timesteps", type=positive_int, help="steps per run on every system (replaces per-system budgets)"
+    )
     parser.add_argument(
         "--system-timesteps", action="extend", nargs="+", default=[], metavar="SYSTEM=STEPS",
         help="the budget of some systems (repeatable); every algorithm on one gets the same",
     )  # fmt: skip
-    parser.add_argument("--eval-freq", type=int)
-    parser.add_argument("--eval-episodes", type=int)
-    parser.add_argument("--learning-starts", type=int)
-    parser.add_argument("--max-episode-steps", type=int)
+    parser.add_argument("--eval-freq", type=positive_int)
+    parser.add_argument("--eval-episodes", type=positive_int)
+    parser.add_argument("--learning-starts", type=nonnegative_int)
+    parser.add_argument("--max-episode-steps", type=positive_int)
     parser.add_argument(
-        "--frame-size", type=int, help="observe the systems through 3 stacked frames of this many pixels (CnnPolicy)"
-    )
+        "--frame-size", type=positive_int,
+        help="observe the systems through 3 stacked frames of this many pixels (CnnPolicy)",
+    )  # fmt: skip
     parser.add_argument(
         "--sac-kwargs", nargs="+", metavar="KEY=VALUE",
         help="agent keywords for every algorithm (SAC, CrossQ, TQC), e.g. gradient_steps=10 "
@@ -133,10 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--dreamer-kwargs", nargs="+", metavar="KEY=VALUE",
         help="ACHGNDreamer keywords for every dreamer:<model> algorithm, e.g. model_gradient_steps=2000",
     )  # fmt: skip
-    parser.add_argument("--threshold", action="extend", nargs="+", default=[], metavar="SYSTEM=VALUE")
+    parser.add_argument(
+        "--threshold", action="extend", nargs="+", default=[], metavar="SYSTEM=VALUE",
+        help="the return threshold of some of the systems run (steps to threshold)",
+    )  # fmt: skip
     parser.add_argument("--regret", choices=("global", "local"), default="global")
-    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel processes")
+    parser.add_argument("--torch-threads", type=positive_int, default=1, help="torch threads per run")
     parser.add_argument("--output", type=Path, help="folder (default: runs/rl-<time>); finished runs are skipped")
     parser.add_argument("--report-only", action="store_true", help="only rebuild the report from finished runs")
     return parser
@@ -162,12 +169,18 @@ def _system_budgets(items: list[str], systems: tuple[str, ...]) -> dict[str, int
     return budgets
 
 
-def thresholds_from_args(items: list[str]) -> dict[str, float]:
-    """The return thresholds: :data:`THRESHOLDS` with ``--threshold SYSTEM=VALUE`` items over them."""
+def thresholds_from_args(items: list[str], systems: tuple[str, ...] | None = None) -> dict[str, float]:
+    """The return thresholds: :data:`THRESHOLDS` with ``--threshold SYSTEM=VALUE`` items over them; with
+    ``systems``, an item must name one of them (another name would be ignored)."""
     thresholds = dict(THRESHOLDS)
     for system, value in parse_assignments(items, "--threshold item").items():
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
             raise ValueError(f"cannot read --threshold {system}={value!r}: write SYSTEM=VALUE, e.g. pendulum=300")
+        if systems is not None and system not in systems:
+            raise ValueError(
+                f"--threshold names {system!r}, which is not among the systems {', '.join(systems)}: a threshold "
+                "is given by the system's name as --systems gives it"
+            )
         thresholds[system] = float(value)
     return thresholds
 
@@ -180,7 +193,10 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
     if args.algos:
         changes["algos"] = tuple(split_top_level(args.algos))
     if args.seeds:
-        changes["seeds"] = tuple(int(seed) for seed in split_top_level(args.seeds))
+        seeds = split_top_level(args.seeds)
+        if not all(seed.lstrip("-").isdigit() for seed in seeds):
+            raise ValueError(f"--seeds takes comma-separated integers, e.g. --seeds 0,1,2; got {args.seeds!r}")
+        changes["seeds"] = tuple(int(seed) for seed in seeds)
     for name in ("timesteps", "eval_freq", "eval_episodes", "learning_starts", "max_episode_steps", "frame_size"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
@@ -206,10 +222,18 @@ def preset_from_args(args: argparse.Namespace) -> RLPreset:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = build_parser().parse_args(argv)
-    preset = preset_from_args(args)
-    thresholds = thresholds_from_args(args.threshold)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     output = args.output or default_output("rl")
+    try:  # argparse's usage error (exit code 2), as for a flag's type, before any run starts
+        preset = preset_from_args(args)
+        thresholds = thresholds_from_args(args.threshold, preset.systems)
+    except ValueError as error:
+        parser.error(str(error))
+    try:
+        check_writable_folder(output)
+    except ValueError as error:
+        parser.error(f"--output: {error}")
     command = command_line("sb3_achgn.benchmarks.rl", argv)
     settings = output / "settings.json"
     if args.report_only and settings.exists():  # the report names the command that ran the runs

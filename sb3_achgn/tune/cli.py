@@ -15,6 +15,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from optuna.trial import TrialState
+
 from sb3_achgn.benchmarks.common import command_line
 from sb3_achgn.envs.systems import UnknownEnvironmentError
 from sb3_achgn.tune import tuner
@@ -23,6 +25,7 @@ from sb3_achgn.tune.search_space import SearchSpace, parse_constraints
 from sb3_achgn.tune.storage import StorageError
 from sb3_achgn.tune.tuner import OBJECTIVES, TuneError, TuneResult, tune
 from sb3_achgn.tune.zoo import ZOO_CONFIG, ZooConfigError
+from sb3_achgn.utils.cli import positive_int
 from sb3_achgn.utils.progress import show_progress
 
 PROG = "python -m sb3_achgn.tune"
@@ -69,7 +72,7 @@ def _study_flags(parser: argparse.ArgumentParser) -> None:
     add("--tune-k-r", action="store_true", help="also tune the reconstruction threshold k_R")
     add("--tune-nu", action="store_true", help="also tune GECO's multiplier rate nu")
     add("--span", type=float, default=10.0, help="ranges are [default / span, default * span] (default 10)")
-    add("--n-trials", type=int, default=20, help="trials this process runs (default 20; Optuna's meaning)")
+    add("--n-trials", type=positive_int, default=20, help="trials this process runs (default 20; Optuna's meaning)")
     add("--timeout", type=float, default=None, help="stop starting trials after this many seconds")
     add("--n-jobs", type=int, default=1, help="trials in parallel threads of this process (default 1)")
     add("--storage", default=None, help="journal file *.log or database URL (default: OUTPUT/study.log)")
@@ -83,7 +86,7 @@ def _study_flags(parser: argparse.ArgumentParser) -> None:
     add("--pruner-startup-trials", type=int, default=5, help="trials before the pruner prunes (default 5)")
     add("--pruner-warmup-steps", type=int, default=None, help="steps of a trial before it may be pruned (default: "
         "three evaluations, i.e. 3 x eval_every gradient steps for mae, 3 for return)")  # fmt: skip
-    add("--torch-threads", type=int, default=1, help="torch threads (default 1)")
+    add("--torch-threads", type=positive_int, default=1, help="torch threads (default 1)")
     add("--no-progress", action="store_true", help="no progress bar (default: one on a terminal only)")
 
 
@@ -131,7 +134,7 @@ def main(argv: list[str] | None = None) -> TuneResult:
         parser.error(str(error))
     print(command_line("sb3_achgn.tune", argv))
     try:
-        return tune(
+        result = tune(
             args.env, objective=args.objective, preset=args.preset, overrides=overrides, space=space,
             n_trials=args.n_trials, timeout=args.timeout, n_jobs=args.n_jobs, storage=args.storage,
             study_name=args.study_name, seed=args.seed, output=args.output, device=args.device,
@@ -141,3 +144,8 @@ def main(argv: list[str] | None = None) -> TuneResult:
         )  # fmt: skip
     except (UnknownEnvironmentError, StorageError, TuneError, ZooConfigError) as error:
         parser.error(str(error))
+    failed = [trial for trial in result.trials if trial.state == TrialState.FAIL]
+    if result.trials and len(failed) == len(result.trials):
+        reason = failed[0].user_attrs.get("fail_reason", "see the log above")
+        raise SystemExit(f"{PROG}: every trial of this run failed ({len(failed)}); the first: {reason}")
+    return result

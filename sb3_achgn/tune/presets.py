@@ -9,6 +9,7 @@ help of :data:`FIELD_HELP`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, replace
 from typing import Any
@@ -118,6 +119,32 @@ FIELD_HELP: dict[str, dict[str, str]] = {
 """The help of each preset field's flag, by objective (the fields' docstrings are for readers of the code)."""
 
 PRESETS = {"mae": MAE_PRESETS, "return": RETURN_PRESETS}
+
+
+ZERO_ALLOWED = frozenset({"patience", "learning_starts", "model_learning_starts", "weight_decay"})
+"""Numeric preset fields for which 0 means something (never stop early, no random steps, no decay)."""
+UNBOUNDED = frozenset({"seed"})
+"""Numeric preset fields that take any value."""
+FRACTIONS = frozenset({"val_fraction"})
+"""Preset fields that are a share, in (0, 1)."""
+
+
+def field_problem(name: str, value: Any) -> str | None:
+    """What is wrong with ``value`` for the numeric preset field ``name`` (its type already checked), else None.
+
+    Counts, sizes and rates must be above 0 (``gradient_steps=0`` trains nothing, and every trial would fail on
+    the missing validation), except :data:`ZERO_ALLOWED`, which may be 0; None stands for the default where a
+    field takes it.
+    """
+    if value is None or isinstance(value, bool | str) or name in UNBOUNDED:
+        return None
+    if isinstance(value, float) and not math.isfinite(value):
+        return "must be a finite number"
+    if name in FRACTIONS:
+        return None if 0.0 < value < 1.0 else "must be in (0, 1)"
+    if name in ZERO_ALLOWED:
+        return None if value >= 0 else "must be at least 0"
+    return None if value > 0 else "must be above 0"
 
 
 def preset_fields(preset: Any) -> dict[str, tuple[Any, Any]]:

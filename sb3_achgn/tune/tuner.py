@@ -40,7 +40,7 @@ from rich.console import Console
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import UnknownEnvironmentError, get_physics_spec
 from sb3_achgn.tune.objectives import MAEObjective, ReturnObjective
-from sb3_achgn.tune.presets import PRESETS, preset_fields, preset_settings, with_fields
+from sb3_achgn.tune.presets import PRESETS, field_problem, preset_fields, preset_settings, with_fields
 from sb3_achgn.tune.report import best_table, best_trial, best_yaml, env_label, save_plots, write_trials_csv
 from sb3_achgn.tune.search_space import SearchSpace
 from sb3_achgn.tune.storage import fail_stale_trials, open_storage, storage_label, worker_name
@@ -59,12 +59,15 @@ class TuneError(ValueError):
 
 @dataclass
 class TuneResult:
-    """A finished (or interrupted) study, its best trial (None if none completed) and the files written."""
+    """A finished (or interrupted) study, its best trial (None if none completed), the files written and the trials
+    this call ran."""
 
     study: optuna.Study
     best: FrozenTrial | None
     output: Path
     files: dict[str, Path | str] = field(default_factory=dict)
+    trials: list[FrozenTrial] = field(default_factory=list)
+    """The trials this process ran in this call (not the study's earlier ones, nor other workers')."""
 
 
 def make_sampler(seed: int | None, n_startup_trials: int = 10) -> optuna.samplers.TPESampler:
@@ -122,6 +125,9 @@ def make_preset(objective: str, name: str, overrides: dict[str, Any] | None = No
             kinds = typing.get_args(known[key][0]) or (known[key][0],)
             written = " | ".join("None" if kind is type(None) else kind.__name__ for kind in kinds)
             raise TuneError(f"Preset field {key} takes {written}, got {value!r}")
+        problem = field_problem(key, value)
+        if problem is not None:
+            raise TuneError(f"Preset field {key} {problem}, got {value!r}")
     return with_fields(presets[name], overrides or {})
 
 
@@ -239,6 +245,7 @@ def tune(
     study.pruner = make_pruner(pruner_startup_trials, pruner_warmup_steps)
     output.mkdir(parents=True, exist_ok=True)
     show_bar = progress and n_jobs == 1 and (n_trials is not None or timeout is not None)
+    earlier = {trial.number for trial in study.get_trials(deepcopy=False)}
     try:
         study.optimize(
             _record_failures(function, seed_now), n_trials=n_trials, timeout=timeout, n_jobs=n_jobs,
@@ -246,7 +253,13 @@ def tune(
         )  # fmt: skip
     except KeyboardInterrupt:  # the trial in progress is recorded as failed; report what there is
         print("Interrupted; reporting the trials finished so far.")
-    return finish(study, env_id, space, entry, output, OBJECTIVES[objective], settings, storage_label(opened))
+    result = finish(study, env_id, space, entry, output, OBJECTIVES[objective], settings, storage_label(opened))
+    worker = worker_name()
+    result.trials = [
+        trial for trial in study.get_trials(deepcopy=False)
+        if trial.number not in earlier and trial.user_attrs.get("worker") == worker
+    ]  # fmt: skip
+    return result
 
 
 def finish(

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import argparse
 import ast
+import os
 import sys
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import tyro
@@ -41,6 +43,40 @@ def parse_assignments(items: Iterable[str], what: str = "keyword") -> dict[str, 
             raise ValueError(f"cannot read the {what} {item!r}: write KEY=VALUE, e.g. gradient_steps=10")
         result[key.strip()] = literal(value)
     return result
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: an integer of at least 1 (``--timesteps``, ``--jobs``), else argparse's usage error."""
+    return _bounded_int(text, 1)
+
+
+def nonnegative_int(text: str) -> int:
+    """An argparse ``type``: an integer of at least 0 (``--learning-starts``)."""
+    return _bounded_int(text, 0)
+
+
+def _bounded_int(text: str, least: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{value} is below {least}: give an integer of at least {least}")
+    return value
+
+
+def check_writable_folder(path: Path) -> None:
+    """Raise ``ValueError`` unless ``path`` is a folder that exists and is writable, or can be made: its nearest
+    existing ancestor is a writable folder. Nothing is created."""
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing == path and not path.is_dir():
+        raise ValueError(f"{path} exists and is not a folder")
+    if not existing.is_dir():
+        raise ValueError(f"{path} cannot be made: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{path} cannot be written: {existing} is not writable")
 
 
 def format_assignments(mapping: Mapping[str, Any]) -> list[str]:
