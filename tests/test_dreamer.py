@@ -167,15 +167,16 @@ def test_a_non_finite_row_is_dropped_from_its_update_not_the_update():
 
 
 def test_the_dreamer_learns_where_early_episodes_are_shorter_than_its_window():
-    # Random InvertedPendulum-v5 episodes last about 5 steps: no 16-step window for a while. After model_train_freq
-    # steps without one the refits take the longest windows there are (model_min_window=2 by default).
-    agent = make("dnn", env="InvertedPendulum-v5", model_window=16, learning_starts=100, model_train_freq=50)
-    with pytest.warns(UserWarning, match=r"no refit windows of model_window=16 steps for 50 steps"):
+    # Random InvertedPendulum-v5 episodes last about 5 steps, and 2 held-out windows of 40 steps need 410 stored
+    # ones: no 40-step windows in 300 steps. After model_train_freq steps without one, the refits take the longest
+    # windows there are (model_min_window=2 by default).
+    agent = make("dnn", env="InvertedPendulum-v5", model_window=40, learning_starts=100, model_train_freq=50)
+    with pytest.warns(UserWarning, match=r"no refit windows of model_window=40 steps for 50 steps"):
         agent.learn(300)
     assert agent.last_refit is not None and agent._n_updates > 0
-    assert 2 <= agent.refit_window < 16 and agent.refits_skipped == 50  # the first due refit, then every one
+    assert 2 <= agent.refit_window < 40 and agent.refits_skipped == 50  # the first due refit waited, no later one
     with pytest.raises(NoRefitError, match="no world-model refit for 100"):  # no fallback: waits, then an error
-        make("dnn", env="InvertedPendulum-v5", model_window=16, learning_starts=100, model_train_freq=10,
+        make("dnn", env="InvertedPendulum-v5", model_window=40, learning_starts=100, model_train_freq=10,
              model_min_window=None).learn(300)  # fmt: skip
 
 

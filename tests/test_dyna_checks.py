@@ -71,9 +71,9 @@ def test_the_longest_refit_window_is_the_longest_a_full_buffer_gives(n_stored, n
 
 
 def test_refits_that_cannot_cut_windows_are_counted_warned_about_once_then_an_error(tmp_path):
-    # Random InvertedPendulum-v5 episodes last a few steps: no 40-step window within one, while the env's limit
-    # (1000 steps) allows them. Refits are tried at every training step, then refused after 10 x model_train_freq.
-    model = agent("InvertedPendulum-v5", model_window=40, learning_starts=50, model_learning_starts=50,
+    # The env's limit (1000 steps) allows 200-step windows; random InvertedPendulum-v5 episodes of a few steps and
+    # 251 steps in all hold none. Refits are tried at every training step, then refused after 10 x model_train_freq.
+    model = agent("InvertedPendulum-v5", model_window=200, learning_starts=50, model_learning_starts=50,
                   model_train_freq=20)  # fmt: skip
     model.set_logger(configure(str(tmp_path), ["csv"]))
     with (
@@ -84,7 +84,7 @@ def test_refits_that_cannot_cut_windows_are_counted_warned_about_once_then_an_er
     assert sum("no world-model refit" in str(warning.message) for warning in warned) == 1
     assert model.last_refit is None and model.refits_skipped == 201 and model.num_timesteps == 251
     with (tmp_path / "progress.csv").open() as file:
-        assert "world_model/refits_skipped" in file.readline().split(",")
+        assert "world_model/refits_skipped" in file.readline().strip().split(",")
 
 
 # -- 2. the trainer's state across save and load -------------------------------------------------------------------
@@ -156,7 +156,7 @@ def test_a_reward_function_returning_nan_does_not_reach_the_agent():
         ("dyna", "batch_size", -5, "batch_size must be an integer of at least 1, got -5"),
         ("dyna", "gradient_steps", 0, "gradient_steps must be an integer of at least 1 .*got 0"),
         ("dyna", "train_freq", 0, "train_freq must be an integer of at least 1"),
-        ("dyna", "learning_rate", float("nan"), "learning_rate must be a finite number above 0"),
+        ("dyna", "learning_rate", float("nan"), "learning_rate must be a finite number of at least 0"),
         ("dyna", "tau", 0.0, r"tau must be in \(0, 1\]"),
         ("dyna", "target_update_interval", 0, "target_update_interval must be an integer of at least 1"),
         ("dyna", "ent_coef", -0.1, "ent_coef must be 'auto'"),

@@ -109,8 +109,10 @@ def check_agent_keywords(agent: Any) -> None:
         )
     frequency = agent.train_freq[0] if isinstance(agent.train_freq, tuple) else agent.train_freq  # TrainFreq too
     check_integers({"train_freq": frequency}, 1)
-    if not callable(agent.learning_rate):
-        check_positive({"learning_rate": agent.learning_rate})
+    rate = agent.learning_rate
+    # 0 is allowed: rl_zoo3's enjoy loads every agent with learning_rate=0.0 (custom_objects), to act only
+    if not callable(rate) and not (is_number(rate) and math.isfinite(rate) and rate >= 0):
+        raise ValueError(f"learning_rate must be a finite number of at least 0 (or a schedule), got {rate!r}")
     if not (is_number(agent.gamma) and 0.0 <= agent.gamma <= 1.0):
         raise ValueError(f"gamma must be in [0, 1], got {agent.gamma!r}")
     if not (is_number(agent.tau) and 0.0 < agent.tau <= 1.0):
