@@ -22,8 +22,8 @@ from sb3_achgn.world_models.pixels import stack_windows
 MODEL_MAX_HOLDOUT = 1000
 """The most held-out windows of a refit (MBPO holds out at most 5000 transitions)."""
 MAX_SKIPPED_REFIT_FREQS = 10
-"""A refit that cannot cut its windows is tried again at every training step; after this many ``model_train_freq``
-of environment steps without one, ``learn`` raises :class:`NoRefitError`."""
+"""A refit that cannot cut its windows is tried again at every training step; this many ``model_train_freq`` of
+environment steps after the first attempt that found none, ``learn`` raises :class:`NoRefitError`."""
 
 
 class NoRefitError(RuntimeError):
@@ -34,6 +34,13 @@ class NoRefitError(RuntimeError):
 class RefitMixin:
     """Refits of a model-based agent's world model (see :class:`~sb3_achgn.dyna.model_based.WorldModelMixin`)."""
 
+    num_timesteps: int
+    model_window: int
+    model_min_window: int | None
+    model_train_freq: int
+    model_learning_starts: int
+    model_max_windows: int
+    model_holdout_fraction: float
     world_model: Any
     world_model_trainer: WorldModelTrainer
     replay_buffer: ReplayBuffer
@@ -109,10 +116,13 @@ class RefitMixin:
         self.logger.record("world_model/refits_skipped", self.refits_skipped)
         if self._skipping_since is None:
             self._skipping_since = self.num_timesteps
-        longest = longest_episode(self.replay_buffer)
+        waited = self.num_timesteps - self._skipping_since
+        too_long = waited >= MAX_SKIPPED_REFIT_FREQS * self.model_train_freq
+        if self._warned_skipped_refit and not too_long:
+            return
         advice = (
-            f"the longest episode in the replay buffer has {longest} steps; pass a shorter model_window (or "
-            "model_min_window, the shortest a refit may fall back to)"
+            f"the longest episode in the replay buffer has {longest_episode(self.replay_buffer)} steps; pass a "
+            "shorter model_window (or model_min_window, the shortest a refit may fall back to)"
         )
         if not self._warned_skipped_refit:
             self._warned_skipped_refit = True
@@ -122,8 +132,7 @@ class RefitMixin:
                 f"{MAX_SKIPPED_REFIT_FREQS * self.model_train_freq} steps without a refit learn raises; {advice}",
                 stacklevel=2,
             )
-        waited = self.num_timesteps - self._skipping_since
-        if waited >= MAX_SKIPPED_REFIT_FREQS * self.model_train_freq:
+        if too_long:
             raise NoRefitError(
                 f"{type(self).__name__}: no world-model refit for {waited} environment steps (since step "
                 f"{self._skipping_since}, {self.refits_skipped} attempts skipped): {error}. The agent has been "
