@@ -46,7 +46,7 @@ def test_the_issue_reproduction_keeps_a_finite_model():
     model = ACHGNDyna(
         "MlpPolicy", "pendulum", model_learning_rate=1e3, learning_starts=20, model_learning_starts=50,
         model_train_freq=50, model_gradient_steps=10, branches_per_step=1, batch_size=32, model_window=4,
-        ensemble_size=1, n_elites=1, gradient_steps=1, seed=0, world_model_kwargs=TINY_NETS,
+        ensemble_size=1, n_elites=1, gradient_steps=1, seed=0, world_model="achgn", world_model_kwargs=TINY_NETS,
     )  # fmt: skip
     model.learn(300)
     assert all(th.isfinite(value).all() for value in model.world_model.state_dict().values())

@@ -10,6 +10,7 @@ agent live, ||A(x, 0)|| against dt ||dH/dq|| on test observations
 
 from __future__ import annotations
 
+from math import isnan, nan
 from pathlib import Path
 from typing import Any
 
@@ -45,19 +46,13 @@ def energy_diagnostics(
                 continue
             model = load_world_model(path, name=name, system=system)
             energy = energy_rank_correlation(model, system)
-            forces = force_gradient_ratio(model, states)
-            rows.append(
-                dict(
-                    system=system,
-                    model=name,
-                    rho=energy.rho,
-                    abs_rho=energy.abs_rho,
-                    spread_ratio=energy.spread_ratio,
-                    zero_action_force=forces.mean_force_norm,
-                    dt_grad_h=forces.mean_gradient_impulse,
-                    force_ratio=forces.ratio,
-                )
-            )
+            row = dict(system=system, model=name, rho=energy.rho, abs_rho=energy.abs_rho)
+            row |= dict(spread_ratio=energy.spread_ratio, zero_action_force=nan, dt_grad_h=nan, force_ratio=nan)
+            if hasattr(model, "force"):  # achgn_coords has no latent force to compare (its impulse is the task's)
+                forces = force_gradient_ratio(model, states)
+                row |= dict(zero_action_force=forces.mean_force_norm, dt_grad_h=forces.mean_gradient_impulse)
+                row["force_ratio"] = forces.ratio
+            rows.append(row)
             if system in PLOTTED_SYSTEMS:
                 plotted.append(energy)
     return pd.DataFrame(rows), plotted
@@ -91,7 +86,7 @@ def energy_markdown(table: pd.DataFrame) -> str:
         "dt ||dH/dq|| (the momentum change H makes), means per step over test observations. The zero-force and "
         "affine forms have ||A(x, 0)|| = 0 by construction; HGN and INP-HGN have no action force.",
         "",
-        *grid(lambda row: f"{row.zero_action_force:.3g} / {row.dt_grad_h:.3g}"),
+        *grid(lambda row: "—" if isnan(row.dt_grad_h) else f"{row.zero_action_force:.3g} / {row.dt_grad_h:.3g}"),
     ]
     return "\n".join(lines) + "\n"
 
