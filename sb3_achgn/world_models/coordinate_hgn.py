@@ -13,8 +13,8 @@ import torch as th
 
 from sb3_achgn.envs.systems import PhysicsSpec
 from sb3_achgn.world_models.base import WorldModel
-from sb3_achgn.world_models.coordinates import ConfigurationFeatures
-from sb3_achgn.world_models.hamiltonian import ACTIVATIONS, MechanicalHamiltonian
+from sb3_achgn.world_models.coordinates import ConfigurationFeatures, check_coordinate_model
+from sb3_achgn.world_models.hamiltonian import MechanicalHamiltonian
 from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
@@ -77,18 +77,9 @@ class CoordinateHamiltonianNetwork(WorldModel):
         known_force: bool = True,
     ) -> None:
         super().__init__(obs_dim, act_dim, dt, physics_spec=physics_spec, n_encoder_frames=n_encoder_frames)
-        if physics_spec is None or (obs_dim, act_dim) != (physics_spec.obs_dim, physics_spec.act_dim):
-            raise ValueError(
-                f"achgn_coords needs the PhysicsSpec of a system with obs_dim {obs_dim} and act_dim {act_dim}"
-            )
-        if n_encoder_frames != 1:
-            raise ValueError("achgn_coords reads (q, q_dot) off one observation; n_encoder_frames must be 1")
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"Unknown activation {activation!r}; H needs a smooth one: {', '.join(ACTIVATIONS)}")
+        check_coordinate_model(self.name, obs_dim, act_dim, physics_spec, n_encoder_frames, activation, substeps)
         if integrator not in INTEGRATORS:
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
-        if substeps < 1:
-            raise ValueError(f"substeps must be a positive integer, got {substeps}")
         if not metric_floor > 0:
             raise ValueError(f"metric_floor must be > 0 (M(q) is its inverse), got {metric_floor!r}")
         self.spec, self.n = physics_spec, physics_spec.n

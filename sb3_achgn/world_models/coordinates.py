@@ -12,6 +12,34 @@ import torch as th
 from torch import nn
 
 from sb3_achgn.envs.systems import PhysicsSpec
+from sb3_achgn.world_models.hamiltonian import ACTIVATIONS
+
+
+def check_coordinate_model(
+    name: str,
+    obs_dim: int,
+    act_dim: int,
+    physics_spec: PhysicsSpec | None,
+    n_encoder_frames: int,
+    activation: str,
+    substeps: int,
+) -> PhysicsSpec:
+    """The checks every model in generalized coordinates makes (the LNN, ``achgn_coords``); returns the spec.
+
+    It needs the system's spec with these sizes, reads (q, q_dot) off one observation, differentiates its networks
+    twice (a smooth activation) and takes a positive number of integrator steps per env step.
+    """
+    if physics_spec is None or (obs_dim, act_dim) != (physics_spec.obs_dim, physics_spec.act_dim):
+        raise ValueError(f"{name} needs the PhysicsSpec of a system with obs_dim {obs_dim} and act_dim {act_dim}")
+    if n_encoder_frames != 1:
+        raise ValueError(
+            f"{name} reads (q, q_dot) off one observation; n_encoder_frames must be 1, not {n_encoder_frames}"
+        )
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"Unknown activation {activation!r}; {name} needs a smooth one: {', '.join(ACTIVATIONS)}")
+    if substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps}")
+    return physics_spec
 
 
 class ConfigurationFeatures(nn.Module):

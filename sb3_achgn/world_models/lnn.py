@@ -13,7 +13,7 @@ from torch.nn import functional as F
 
 from sb3_achgn.envs.systems import PhysicsSpec
 from sb3_achgn.world_models.base import WorldModel
-from sb3_achgn.world_models.coordinates import ConfigurationFeatures
+from sb3_achgn.world_models.coordinates import ConfigurationFeatures, check_coordinate_model
 from sb3_achgn.world_models.hamiltonian import ACTIVATIONS
 from sb3_achgn.world_models.registry import register_world_model
 
@@ -107,16 +107,7 @@ class LagrangianNetwork(WorldModel):
         potential: Potential | None = None,
     ) -> None:
         super().__init__(obs_dim, act_dim, dt, physics_spec=physics_spec, n_encoder_frames=n_encoder_frames)
-        if physics_spec is None or (obs_dim, act_dim) != (physics_spec.obs_dim, physics_spec.act_dim):
-            raise ValueError(f"lnn needs the PhysicsSpec of a system with obs_dim {obs_dim} and act_dim {act_dim}")
-        if n_encoder_frames != 1:
-            raise ValueError(
-                f"lnn reads (q, q_dot) off one observation; n_encoder_frames must be 1, not {n_encoder_frames}"
-            )
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"Unknown activation {activation!r}; the LNN needs a smooth one: {', '.join(ACTIVATIONS)}")
-        if substeps < 1:
-            raise ValueError(f"substeps must be a positive integer, got {substeps}")
+        check_coordinate_model("lnn", obs_dim, act_dim, physics_spec, n_encoder_frames, activation, substeps)
         if loss_type not in ("l1", "mse"):
             raise ValueError(f"loss_type must be 'l1' or 'mse', got {loss_type!r}")
         self.spec = physics_spec
