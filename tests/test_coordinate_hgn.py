@@ -13,6 +13,7 @@ from sb3_achgn.world_models import (
     make_world_model,
     save_world_model,
 )
+from sb3_achgn.world_models.base import WorldModel
 
 
 def model(system: str = "cartpole", seed: int = 0, **kwargs):
@@ -88,3 +89,17 @@ def test_save_and_load_predict_identically(tmp_path):
 def test_a_task_without_coordinates_is_refused_with_the_models_that_run_anywhere():
     with pytest.raises(WorldModelUnavailableError, match="achgn_coords needs the system's generalized coordinates"):
         make_world_model("achgn_coords", obs_dim=5, act_dim=1, dt=0.05)
+
+
+@pytest.mark.parametrize("system", ["pendulum", "cart2pole"])
+def test_the_rollout_is_the_contracts_step_by_step_one(system):
+    """The rollout hands each decoded state on to the next step instead of decoding it twice: bit for bit the
+    generic encode - step - decode loop of WorldModel.rollout, whose step decodes for itself."""
+    net = model(system)
+    with th.no_grad():
+        net.action_net[-1].weight.normal_()  # a learned force that reads the decoded state
+    spec = net.spec
+    q, q_dot = th.randn(6, spec.n, dtype=th.float64), th.randn(6, spec.n, dtype=th.float64)
+    start = spec.generalized_to_obs(q, q_dot)
+    actions = th.rand(6, 5, net.act_dim, dtype=th.float64) * 2 - 1
+    th.testing.assert_close(net.rollout(start, actions), WorldModel.rollout(net, start, actions), rtol=0, atol=0)

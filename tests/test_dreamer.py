@@ -11,6 +11,7 @@ import torch as th
 from sb3_achgn.benchmarks import speed
 from sb3_achgn.benchmarks.dreamer_speed import bench_dreamer_step_cost
 from sb3_achgn.dreamer import ACHGNDreamer, imagine, lambda_returns
+from sb3_achgn.dreamer.dreamer import BEHAVIOUR_LOGS
 from sb3_achgn.dyna import ACHGNDyna, NoRefitError, WorldModelMismatchError
 from sb3_achgn.utils.cli import format_assignments
 from sb3_achgn.world_models import WORLD_MODELS, WorldModelEnsemble, make_world_model
@@ -118,6 +119,29 @@ def test_actor_gradient_is_the_one_through_the_model(world_model):
     assert all(parameter.requires_grad for parameter in agent.world_model.parameters())  # unfrozen after
     assert_same(state(agent.world_model), model_before)
     assert_same(state(agent.critic_target), target_before)
+
+
+def test_behaviour_update_logs_what_shows_a_dead_actor():
+    """The logged saturation and log sigma are the actor's on the start states: a mean pushed far out saturates every
+    action component (``dreamer/action_saturation`` 1), a centred one none."""
+    agent = make("dnn", learning_rate=0.0)
+    agent.learn(70)
+    start = th.as_tensor(agent.replay_buffer.observations[:16, 0])
+    with th.no_grad():
+        agent.actor.mu.weight.zero_()
+        agent.actor.mu.bias.fill_(60.0)
+    logs = agent.behaviour_update(start)
+    assert logs["action_saturation"] == 1.0
+    with th.no_grad():
+        agent.actor.mu.bias.zero_()
+        agent.actor.log_std.weight.zero_()
+        agent.actor.log_std.bias.fill_(-1.0)
+    logs = agent.behaviour_update(start)
+    assert logs["action_saturation"] == 0.0 and logs["actor_log_std"] == pytest.approx(-1.0)
+    with th.no_grad():
+        value = agent.critic(start).mean()
+    assert logs["value"] == pytest.approx(float(value), rel=1e-5)
+    assert set(logs) == set(BEHAVIOUR_LOGS)
 
 
 def test_save_load_predicts_identically_and_keeps_learning(tmp_path):

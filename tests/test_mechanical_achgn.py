@@ -5,6 +5,7 @@ import pytest
 import torch as th
 
 from sb3_achgn.data import generate_trajectories
+from sb3_achgn.dreamer import ACHGNDreamer
 from sb3_achgn.dyna import ACHGNDyna
 from sb3_achgn.world_models import WorldModelEnsemble, load_world_model, make_world_model, save_world_model
 
@@ -95,3 +96,18 @@ def test_on_a_system_with_a_cart_the_default_is_the_mechanical_ac_hgn(capsys):
     agent = ACHGNDyna("MlpPolicy", "cartpole", verbose=1, **SMALL_AGENT)
     assert agent.world_model_name == "achgn_mech" and agent.world_model.members.integrator == "midpoint"
     assert "world model 'achgn_mech': the mechanical AC-HGN (a cart" in capsys.readouterr().out
+
+
+def dreamer_keywords() -> dict:
+    """SMALL_AGENT's values afresh: SB3 writes SAC's keys (``use_sde``) into the policy_kwargs it is given."""
+    return {"learning_starts": 10, "policy_kwargs": {"net_arch": [16, 16]}, "seed": 0}
+
+
+def test_the_dreamers_default_is_chosen_as_the_dynas(tmp_path):
+    agent = ACHGNDreamer("MlpPolicy", "pendulum", **dreamer_keywords())
+    assert agent.world_model_name == "achgn_coords" and agent.world_model.name == "achgn_coords"
+    agent.save(tmp_path / "dreamer")
+    assert ACHGNDreamer.load(tmp_path / "dreamer").world_model_name == "achgn_coords"
+    assert ACHGNDreamer("MlpPolicy", "cartpole", **dreamer_keywords()).world_model_name == "achgn_mech"
+    with pytest.warns(UserWarning, match="the task has no coordinates"):
+        assert ACHGNDreamer("MlpPolicy", "Swimmer-v5", **dreamer_keywords()).world_model_name == "achgn"

@@ -1,6 +1,6 @@
 """ACHGNDreamer: the AC-HGN paper's RL learner, an actor and a value trained on rollouts inside the world model.
 
-    ACHGNDreamer("MlpPolicy", "pendulum", world_model="achgn").learn(100_000)
+    ACHGNDreamer("MlpPolicy", "pendulum").learn(100_000)  # AC-HGN in the pendulum's coordinates
 
 The learner of Ramesh & Ravindran (2023, "Physics-informed model-based reinforcement learning"), which the AC-HGN
 paper (L4DC 2025) plugs its model into, as an SB3 off-policy algorithm (docs/dreamer.md). The world model is refit on
@@ -50,6 +50,19 @@ def frozen(*modules: nn.Module):
             module.train(mode)
             for parameter, flag in zip(module.parameters(), module_flags, strict=True):
                 parameter.requires_grad_(flag)
+
+
+SATURATED = 0.95
+"""An action component counts as saturated (``dreamer/action_saturation``) where ``|tanh(mu)|`` exceeds this: the
+tanh's slope there is below 0.1, so the value's gradient barely reaches the actor's mean."""
+BEHAVIOUR_LOGS = (
+    "actor_loss", "critic_loss", "imagined_return", "imagined_reward", "value", "actor_log_std", "actor_mean_abs",
+    "action_saturation",
+)  # fmt: skip
+"""What each behaviour update logs (``dreamer/<name>``, the mean over the updates since the last dump): the losses,
+the start states' imagined λ-return, the mean imagined reward, the critic's V(s_0), the actor's mean log sigma, its mean
+|μ| before the tanh and the fraction of saturated action components on the start states (a runaway |μ| is the dead
+actor of docs/dreamer.md, "Why the Dreamer fell back")."""
 
 
 class DreamerLearner(OffPolicyAlgorithm):
@@ -150,6 +163,9 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
 
     :param world_model: a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn"``, ``"lnn"``, ...) or a
         :class:`WorldModel` subclass; with ``ensemble_size`` > 1, each imagined trajectory follows a random elite.
+        None (the default): the best measured AC-HGN form for the task, as for the Dyna agents
+        (:func:`~sb3_achgn.world_models.registry.default_world_model`: ``achgn_coords`` where the task has
+        coordinates and no cart, ``achgn_mech`` with a cart, else ``achgn`` with a warning).
     :param model_learning_starts: environment steps before the first refit (None: ``learning_starts``).
     :param model_min_window: where no window of ``model_window`` steps could be cut for ``model_train_freq`` steps
         (a task whose early episodes are shorter, as random InvertedPendulum-v5 episodes of about 5 steps), a refit
@@ -163,7 +179,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         policy: str | type[DreamerPolicy],
         env: gym.Env | Any | str,
         *,
-        world_model: str | type[WorldModel] = "achgn",
+        world_model: str | type[WorldModel] | None = None,
         learning_starts: int = 10_000,
         ensemble_size: int = 1,
         n_elites: int = 1,
@@ -202,7 +218,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
             return
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        logs: dict[str, list[float]] = {"actor_loss": [], "critic_loss": [], "imagined_return": []}
+        logs: dict[str, list[float]] = {key: [] for key in BEHAVIOUR_LOGS}
         for _ in range(gradient_steps):
             # Raw observations (no VecNormalize): the world model's units.
             start = self.replay_buffer.sample(batch_size).observations
@@ -257,8 +273,9 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
                 )
             if finite_rows.any():
                 self._set_random_state(random_state)
-                losses = self._behaviour_losses(observations[finite_rows.to(observations.device)])
-        actor_loss, critic_loss, returns, finite_rows = losses
+                observations = observations[finite_rows.to(observations.device)]
+                losses = self._behaviour_losses(observations)
+        actor_loss, critic_loss, returns, rewards, finite_rows = losses
         self.actor.optimizer.zero_grad(set_to_none=True)
         self.critic.optimizer.zero_grad(set_to_none=True)
         finite = bool(finite_rows.all() and th.isfinite(actor_loss) and th.isfinite(critic_loss))
@@ -279,14 +296,26 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         self._n_updates += 1
         if self._n_updates % self.target_update_interval == 0:
             self.critic_target.load_state_dict(self.critic.state_dict())
+        with th.no_grad():
+            start = self._policy_input(observations)
+            mean, log_std, _ = self.actor.get_action_dist_params(start)
+            value = self.critic(start)
         return {
             "actor_loss": float(actor_loss.detach()),
             "critic_loss": float(critic_loss.detach()),
             "imagined_return": float(returns[0].detach().mean()),
+            "imagined_reward": float(rewards.detach().mean()),
+            "value": float(value.mean()),
+            "actor_log_std": float(log_std.mean()),
+            "actor_mean_abs": float(mean.abs().mean()),
+            "action_saturation": float((th.tanh(mean).abs() > SATURATED).float().mean()),
         }
 
-    def _behaviour_losses(self, observations: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-        """``(actor_loss, critic_loss, returns (T, B), finite_rows (B,))`` of one imagination from ``observations``."""
+    def _behaviour_losses(
+        self, observations: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """``(actor_loss, critic_loss, returns (T, B), rewards (T, B), finite_rows (B,))`` of one imagination from
+        ``observations``."""
         with frozen(self.world_model, self.reward_head, self.termination_head):
             trajectory = imagine(
                 self.world_model, observations, self._act, self.imagination_horizon, self._elite_generator
@@ -308,7 +337,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         finite_rows = th.isfinite(states).all(-1).all(0)
         for term in (rewards, continues, next_values, trajectory.log_probs, values):
             finite_rows = finite_rows & th.isfinite(term).all(0)
-        return actor_loss, critic_loss, returns, finite_rows.detach()
+        return actor_loss, critic_loss, returns, rewards, finite_rows.detach()
 
     def _random_state(self) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
         """The random state an imagination draws from: torch's (the actor's noise; CUDA's on a GPU) and the elites'."""

@@ -130,9 +130,13 @@ class CoordinateHamiltonianNetwork(WorldModel):
         return th.cat([q, p], -1)
 
     def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return self._step(latent, action, self.decode(latent))
+
+    def _step(self, latent: th.Tensor, action: th.Tensor, decoded: th.Tensor) -> th.Tensor:
+        """:meth:`step` given ``decoded = decode(latent)``, the observation the action embedding reads."""
         q, p = latent[..., : self.n], latent[..., self.n :]
         action = action.to(latent.dtype)
-        x_t = self.normalize_obs(self.decode(latent))
+        x_t = self.normalize_obs(decoded)
         impulse = self.spec.generalized_force(action) * (0.5 * self.dt / self.substeps) if self.known_force else None
         h = self.dt / self.substeps
         for _ in range(self.substeps):
@@ -150,6 +154,20 @@ class CoordinateHamiltonianNetwork(WorldModel):
         q, p = latent[..., : self.n], latent[..., self.n :]
         q_dot = (self._inverse_mass(q) @ p[..., None]).squeeze(-1)
         return self.spec.generalized_to_obs(q, q_dot)
+
+    def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """:meth:`WorldModel.rollout`, each decoded state handed on to the next step (which reads it) rather than
+        decoded twice: the same numbers, one metric evaluation fewer per step."""
+        frames = self._frames(observations)
+        latent = self.encode(frames)
+        decoded = self.decode(latent)
+        offset = frames[:, -1].to(latent.dtype) - decoded if self.decoding == "delta" else th.zeros_like(decoded)
+        predictions = [decoded + offset]
+        for t in range(actions.shape[1]):
+            latent = self._step(latent, actions[:, t], decoded)
+            decoded = self.decode(latent)
+            predictions.append(decoded + offset)
+        return th.stack(predictions, 1)  # T + 1 tensors (B, obs_dim) -> (B, T + 1, obs_dim)
 
     def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """L1 open-loop error over the window ``(B, T + 1, obs_dim)`` in normalized units (as the LNN's)."""
