@@ -13,15 +13,25 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal, NamedTuple
 
+import numpy as np
+
 from sb3_achgn.envs.rewards import swing_up_reward
 from sb3_achgn.utils import array_namespace
 
 CoordinateKind = Literal["slide", "hinge"]
-EntryKind = Literal["position", "cos", "sin", "velocity"]
+EntryKind = Literal["position", "cos", "sin", "velocity", "carried", "predicted"]
+EXOGENOUS_KINDS = ("carried", "predicted")
+"""Observation entries the mechanics does not evolve: ``"carried"`` ones (a target's position) stay as they are over
+a model's rollout; ``"predicted"`` ones (a fingertip-to-target vector, a constraint force) are a learned function of
+the state. Their ``coordinate`` is -1."""
 
 
 class ObsEntry(NamedTuple):
-    """One entry of the observation vector: what it is and which generalized coordinate it describes."""
+    """One entry of the observation vector: what it is and which generalized coordinate it describes.
+
+    ``"position"`` is the coordinate itself (a slide's x, or a raw hinge angle), ``"cos"`` and ``"sin"`` those of a
+    hinge angle, ``"velocity"`` its time derivative; :data:`EXOGENOUS_KINDS` describe no coordinate (-1).
+    """
 
     kind: EntryKind
     coordinate: int
@@ -46,6 +56,12 @@ class PhysicsSpec:
     :param init_qpos: mean initial configuration (hanging down at rest).
     :param init_noise: standard deviation of the Gaussian noise added to every coordinate at reset.
     :param episode_steps: steps until truncation; the systems never terminate.
+    :param layout: the observation's entries in order, where they are not the seven systems' (positions: x raw,
+        cos and sin of each angle; then every velocity); empty for that canonical layout. Gymnasium tasks
+        (:func:`sb3_achgn.envs.declare_layout`) have their own, exogenous entries included.
+    :param damping: per coordinate, the viscous damping (N s/m or N m s/rad) of its joint, a known force
+        ``-damping * q_dot``; empty for none (the seven systems).
+    :param joint_names: per coordinate, the MuJoCo joint's name, where it is not the seven systems' naming.
     """
 
     name: str
@@ -59,12 +75,37 @@ class PhysicsSpec:
     init_qpos: tuple[float, ...] = ()
     init_noise: float = 0.01
     episode_steps: int = 1000
+    layout: tuple[ObsEntry, ...] = ()
+    damping: tuple[float, ...] = ()
+    joint_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.actuated) != len(self.action_scale):
             raise ValueError(f"{self.name}: one action scale per actuated coordinate is needed")
         if len(self.init_qpos) != self.n:
             raise ValueError(f"{self.name}: init_qpos needs {self.n} entries, got {len(self.init_qpos)}")
+        for field_name in ("damping", "joint_names"):
+            if getattr(self, field_name) and len(getattr(self, field_name)) != self.n:
+                raise ValueError(f"{self.name}: {field_name} needs {self.n} entries, one per coordinate")
+        if self.layout:
+            self._check_layout()
+
+    def _check_layout(self) -> None:
+        """Every coordinate needs its velocity and either its raw position or both cos and sin (a hinge), once."""
+        for i, name in enumerate(self.coordinate_names):
+            kinds = sorted(entry.kind for entry in self.layout if entry.coordinate == i)
+            if kinds not in (["position", "velocity"], ["cos", "sin", "velocity"]):
+                raise ValueError(
+                    f"{self.name}: coordinate {name} needs one velocity entry and either one position entry or a cos "
+                    f"and a sin entry in the observation layout; it has {kinds or 'none'}"
+                )
+            if self.coordinates[i] == "slide" and "cos" in kinds:
+                raise ValueError(f"{self.name}: coordinate {name} is a slide; it has no cos and sin entries")
+        stray = [
+            entry for entry in self.layout if entry.kind not in EXOGENOUS_KINDS and not 0 <= entry.coordinate < self.n
+        ]
+        if stray:
+            raise ValueError(f"{self.name}: layout entries {stray} name no coordinate of {self.coordinate_names}")
 
     @property
     def n(self) -> int:
@@ -91,7 +132,10 @@ class PhysicsSpec:
 
     @cached_property
     def coordinate_names(self) -> tuple[str, ...]:
-        """Names of the coordinates as in docs/environments.md and the MJCF joints: x, theta1.. or q1.."""
+        """Names of the coordinates as in docs/environments.md and the MJCF joints: x, theta1.. or q1.. (or the
+        MuJoCo joints' names, :attr:`joint_names`, where they are given)."""
+        if self.joint_names:
+            return self.joint_names
         angle = "theta" if self.has_cart else "q"
         names, links = [], 0
         for kind in self.coordinates:
@@ -104,7 +148,13 @@ class PhysicsSpec:
 
     @cached_property
     def observation_layout(self) -> tuple[ObsEntry, ...]:
-        """Observation entries in order: positions (x raw, cos and sin of each angle), then all velocities."""
+        """Observation entries in order: :attr:`layout` where it is given, else :attr:`canonical_layout`."""
+        return self.layout or self.canonical_layout
+
+    @cached_property
+    def canonical_layout(self) -> tuple[ObsEntry, ...]:
+        """The seven systems' order: positions (x raw, cos and sin of each angle), then all velocities; also the
+        features ``trig(q)`` the coordinate models' networks read, on any layout."""
         entries: list[ObsEntry] = []
         for i, name in enumerate(self.coordinate_names):
             if self.coordinates[i] == "slide":
@@ -125,25 +175,61 @@ class PhysicsSpec:
                 return index
         raise KeyError(f"{self.name} has no observation entry {kind!r} for coordinate {coordinate}")
 
+    def _indices(self, *kinds: str) -> tuple[int, ...]:
+        return tuple(index for index, entry in enumerate(self.observation_layout) if entry.kind in kinds)
+
+    @cached_property
+    def velocity_indices(self) -> tuple[int, ...]:
+        """Where q_dot's entries lie in the observation, in coordinate order."""
+        return tuple(self.obs_index("velocity", i) for i in range(self.n))
+
+    @cached_property
+    def exogenous_indices(self) -> tuple[int, ...]:
+        """Where the exogenous entries (:data:`EXOGENOUS_KINDS`) lie in the observation, in its order."""
+        return self._indices(*EXOGENOUS_KINDS)
+
+    @cached_property
+    def carried_indices(self) -> tuple[int, ...]:
+        return self._indices("carried")
+
+    @cached_property
+    def predicted_indices(self) -> tuple[int, ...]:
+        return self._indices("predicted")
+
+    def exogenous(self, obs: Any) -> Any:
+        """The exogenous entries ``(..., n_exogenous)`` of observations ``(..., obs_dim)``, in their order."""
+        return obs[..., list(self.exogenous_indices)]
+
     def obs_to_generalized(self, obs: Any) -> tuple[Any, Any]:
         """Map observations ``(..., obs_dim)`` to ``(q, q_dot)``, each ``(..., n)``; numpy or torch.
 
-        Angles come back through ``arctan2(sin, cos)``, so they lie in (-pi, pi].
+        Angles given by cos and sin come back through ``arctan2(sin, cos)``, so they lie in (-pi, pi]; raw ones as
+        they are.
         """
         xp = array_namespace(obs)
         q = []
-        for i, kind in enumerate(self.coordinates):
-            if kind == "slide":
+        for i in range(self.n):
+            kinds = {entry.kind for entry in self.observation_layout if entry.coordinate == i}
+            if "position" in kinds:
                 q.append(obs[..., self.obs_index("position", i)])
             else:
                 q.append(xp.arctan2(obs[..., self.obs_index("sin", i)], obs[..., self.obs_index("cos", i)]))
-        q_dot = obs[..., self.n_positions :]
-        return xp.stack(q, -1), q_dot
+        if not self.layout:  # the canonical layout: the velocities are the last n entries
+            return xp.stack(q, -1), obs[..., self.n_positions :]
+        return xp.stack(q, -1), obs[..., list(self.velocity_indices)]
 
-    def generalized_to_obs(self, q: Any, q_dot: Any) -> Any:
-        """Map ``(q, q_dot)``, each ``(..., n)``, to observations ``(..., obs_dim)``; numpy or torch."""
+    def generalized_to_obs(self, q: Any, q_dot: Any, exogenous: Any = None) -> Any:
+        """Map ``(q, q_dot)``, each ``(..., n)``, to observations ``(..., obs_dim)``; numpy or torch.
+
+        :param exogenous: ``(..., n_exogenous)`` values of the exogenous entries, in the observation's order; needed
+            where the layout has some (:attr:`exogenous_indices`).
+        """
         xp = array_namespace(q, q_dot)
-        columns = []
+        if self.exogenous_indices and exogenous is None:
+            raise ValueError(
+                f"{self.name}'s observation has exogenous entries {list(self.exogenous_indices)}: pass their values"
+            )
+        columns, n_exogenous = [], 0
         for entry in self.observation_layout:
             if entry.kind == "position":
                 columns.append(q[..., entry.coordinate])
@@ -151,8 +237,11 @@ class PhysicsSpec:
                 columns.append(xp.cos(q[..., entry.coordinate]))
             elif entry.kind == "sin":
                 columns.append(xp.sin(q[..., entry.coordinate]))
-            else:
+            elif entry.kind == "velocity":
                 columns.append(q_dot[..., entry.coordinate])
+            else:
+                columns.append(exogenous[..., n_exogenous])
+                n_exogenous += 1
         return xp.stack(columns, -1)
 
     @property
@@ -162,8 +251,22 @@ class PhysicsSpec:
 
     @property
     def n_positions(self) -> int:
-        """Number of observation entries before the velocities."""
-        return self.obs_dim - self.n
+        """Number of position entries (raw, cos or sin) of the observation: on the canonical layout, the entries
+        before the velocities."""
+        return len(self._indices("position", "cos", "sin"))
+
+    @property
+    def n_features(self) -> int:
+        """Size of ``trig(q)``: one feature per slide, cos and sin per hinge (:attr:`canonical_layout`)."""
+        return len(self.coordinates) + sum(kind == "hinge" for kind in self.coordinates)
+
+    def damping_force(self, q_dot: Any) -> Any:
+        """The joints' viscous forces ``-damping * q_dot`` ``(..., n)``; zero where the spec has no damping."""
+        if not self.damping:
+            return q_dot * 0.0
+        if array_namespace(q_dot) is np:
+            return -q_dot * np.asarray(self.damping)
+        return -q_dot * q_dot.new_tensor(self.damping)  # torch, on q_dot's device and in its dtype
 
     def generalized_force(self, action: Any) -> Any:
         """Generalized forces ``(..., n)`` of actions ``(..., act_dim)``.

@@ -13,7 +13,7 @@ import torch as th
 
 from sb3_achgn.envs.systems import PhysicsSpec
 from sb3_achgn.world_models.base import WorldModel
-from sb3_achgn.world_models.coordinates import ConfigurationFeatures, check_coordinate_model
+from sb3_achgn.world_models.coordinates import ConfigurationFeatures, ExogenousEntries, check_coordinate_model
 from sb3_achgn.world_models.hamiltonian import MechanicalHamiltonian
 from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import mlp, zero_force
@@ -86,6 +86,7 @@ class CoordinateHamiltonianNetwork(WorldModel):
         self.latent_dim = self.n
         self.integrator, self.substeps, self.known_force = integrator, int(substeps), bool(known_force)
         self.features = ConfigurationFeatures(physics_spec)
+        self.exogenous = ExogenousEntries(physics_spec)  # none on the seven systems
         # The networks read c = trig(q) (P entries) where MechanicalHamiltonian reads (q, extra): n + (P - n).
         self.hamiltonian_net = MechanicalHamiltonian(
             self.n, self.features.dim - self.n, tuple(hamiltonian_sizes), activation, None, metric_floor, True
@@ -116,40 +117,54 @@ class CoordinateHamiltonianNetwork(WorldModel):
         return factor.transpose(-1, -2) @ factor + self.hamiltonian_net.metric_floor * eye
 
     def hamiltonian(self, latent: th.Tensor) -> th.Tensor:
-        """The learned H ``(B,)`` at s = (q, p) ``(B, 2n)``."""
-        q, p = latent[..., : self.n], latent[..., self.n :]
+        """The learned H ``(B,)`` at s = (q, p) ``(B, 2n)`` (carried entries after them are ignored)."""
+        q, p = latent[..., : self.n], latent[..., self.n : 2 * self.n]
         features = self.features(q)
         # MechanicalHamiltonian's input is (its q, p, its extra): here (c[:n], p, c[n:])
         return self.hamiltonian_net(th.cat([features[..., : self.n], p, features[..., self.n :]], -1))
 
     # -- the contract --------------------------------------------------------------------------------------------
     def encode(self, observations: th.Tensor) -> th.Tensor:
-        """``(B, k, obs_dim) -> (B, 2n)``: q of the last frame and p = M(q) q_dot (a linear solve)."""
-        q, q_dot = self.spec.obs_to_generalized(observations[:, -1].to(self.obs_mean.dtype))
+        """``(B, k, obs_dim) -> (B, 2n + c)``: q of the last frame, p = M(q) q_dot (a linear solve), then the c
+        carried entries (a Gymnasium task's: :class:`~sb3_achgn.world_models.coordinates.ExogenousEntries`)."""
+        last = observations[:, -1].to(self.obs_mean.dtype)
+        q, q_dot = self.spec.obs_to_generalized(last)
         p = th.linalg.solve(self._inverse_mass(q), q_dot[..., None]).squeeze(-1)  # (B, n, n) \ (B, n, 1)
-        return th.cat([q, p], -1)
+        return th.cat([q, p, self.exogenous.carried(last)], -1)
+
+    def _damping_impulse(self, q: th.Tensor, p: th.Tensor, h: float) -> th.Tensor:
+        """The joints' damping over h, ``-damping * q_dot * h`` with q_dot = M(q)^-1 p ``(B, n)`` (zero without)."""
+        q_dot = (self._inverse_mass(q) @ p[..., None]).squeeze(-1)
+        return self.spec.damping_force(q_dot) * h
 
     def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
-        q, p = latent[..., : self.n], latent[..., self.n :]
+        q, p, carried = latent[..., : self.n], latent[..., self.n : 2 * self.n], latent[..., 2 * self.n :]
         action = action.to(latent.dtype)
         x_t = self.normalize_obs(self.decode(latent))
         impulse = self.spec.generalized_force(action) * (0.5 * self.dt / self.substeps) if self.known_force else None
         h = self.dt / self.substeps
+        damped = bool(self.spec.damping) and any(self.spec.damping)
         for _ in range(self.substeps):
             if impulse is not None:
                 p = p + impulse
+            if damped:  # half the damping impulse on each side, like the action's (Strang splitting)
+                p = p + self._damping_impulse(q, p, 0.5 * h)
             q, p = INTEGRATORS[self.integrator](self._gradient, q, p, h)
+            if damped:
+                p = p + self._damping_impulse(q, p, 0.5 * h)
             if impulse is not None:
                 p = p + impulse
         pushed = th.cat([x_t, self.normalize_act(action)], -1)
         at_zero = th.cat([x_t, self.normalize_act(th.zeros_like(action))], -1)
-        return th.cat([q, p + zero_force(self.action_net, pushed, at_zero)], -1)
+        return th.cat([q, p + zero_force(self.action_net, pushed, at_zero), carried], -1)
 
     def decode(self, latent: th.Tensor) -> th.Tensor:
-        """``(B, 2n) -> (B, obs_dim)``: q_dot = M(q)^-1 p, then the observation at (q, q_dot), exactly."""
-        q, p = latent[..., : self.n], latent[..., self.n :]
+        """``(B, 2n + c) -> (B, obs_dim)``: q_dot = M(q)^-1 p, then the observation at (q, q_dot), exactly (the
+        predicted entries from their head)."""
+        q, p, carried = latent[..., : self.n], latent[..., self.n : 2 * self.n], latent[..., 2 * self.n :]
         q_dot = (self._inverse_mass(q) @ p[..., None]).squeeze(-1)
-        return self.spec.generalized_to_obs(q, q_dot)
+        exogenous = self.exogenous.decode(self.features(q), q_dot, carried, self.obs_mean, self.obs_std)
+        return self.spec.generalized_to_obs(q, q_dot, exogenous)
 
     def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """L1 open-loop error over the window ``(B, T + 1, obs_dim)`` in normalized units (as the LNN's)."""

@@ -13,7 +13,7 @@ from torch.nn import functional as F
 
 from sb3_achgn.envs.systems import PhysicsSpec
 from sb3_achgn.world_models.base import WorldModel
-from sb3_achgn.world_models.coordinates import ConfigurationFeatures, check_coordinate_model
+from sb3_achgn.world_models.coordinates import ConfigurationFeatures, ExogenousEntries, check_coordinate_model
 from sb3_achgn.world_models.hamiltonian import ACTIVATIONS
 from sb3_achgn.world_models.registry import register_world_model
 
@@ -54,13 +54,16 @@ class LagrangianNetwork(WorldModel):
 
     The latent state is the system's generalized coordinates and velocities ``(q, q_dot)`` of size 2n, read
     from the observation with ``atan2`` (:meth:`PhysicsSpec.obs_to_generalized`) and mapped back exactly, so
-    nothing is learned but the Lagrangian L(q, q_dot) = 1/2 q_dot' M(q) q_dot - V(q):
+    nothing is learned but the Lagrangian L(q, q_dot) = 1/2 q_dot' M(q) q_dot - V(q) (on a Gymnasium task, also
+    the head of its ``"predicted"`` observation entries; its ``"carried"`` ones follow q_dot in the latent state,
+    unchanged: :class:`~sb3_achgn.world_models.coordinates.ExogenousEntries`):
 
     - M(q) = L L' + epsilon I, L lower-triangular from an MLP on trig(q) (raw x of the cart, cos and sin of
       each angle), its diagonal made positive by softplus + ``diagonal_shift``;
     - V(q) from a second MLP on trig(q), dropped (zero) for the reacher, which moves without gravity;
     - the Euler-Lagrange equations with the known generalized force tau (actions clipped, scaled and put on
-      the actuated coordinates): q_ddot = M^-1 (tau - M_dot q_dot + 1/2 d(q_dot' M q_dot)/dq - dV/dq),
+      the actuated coordinates, plus the joints' known damping ``PhysicsSpec.damping_force``):
+      q_ddot = M^-1 (tau - M_dot q_dot + 1/2 d(q_dot' M q_dot)/dq - dV/dq),
       with M_dot the directional derivative of M along q_dot (forward mode, written out);
     - one Ralston RK2 step per env dt, the action held.
 
@@ -115,7 +118,7 @@ class LagrangianNetwork(WorldModel):
         self.epsilon, self.diagonal_shift, self.loss_type = float(epsilon), float(diagonal_shift), loss_type
         self.substeps = int(substeps)
         self._mass_matrix, self._potential = mass_matrix, potential
-        trig_dim = physics_spec.n_positions  # raw x per slide, (cos, sin) per hinge
+        trig_dim = physics_spec.n_features  # raw x per slide, (cos, sin) per hinge
         n_entries = n * (n + 1) // 2  # n diagonal entries, then the strictly lower triangle
         self.mass_net = None if mass_matrix is not None else _MLP(trig_dim, hidden_sizes, n_entries, activation)
         learn_potential = potential is None and physics_spec.gravity != 0
@@ -127,6 +130,7 @@ class LagrangianNetwork(WorldModel):
         placement[th.cat([th.arange(n) * (n + 1), rows * n + cols]), th.arange(n_entries)] = 1.0
         self.register_buffer("_placement", placement, persistent=False)
         self.features = ConfigurationFeatures(physics_spec)  # trig(q) and its exact Jacobian
+        self.exogenous = ExogenousEntries(physics_spec)  # none on the seven systems
         self._record_config(
             n_encoder_frames=n_encoder_frames,
             hidden_sizes=[int(h) for h in hidden_sizes],
@@ -139,7 +143,7 @@ class LagrangianNetwork(WorldModel):
 
     # -- the Lagrangian ------------------------------------------------------------------------------------------
     def trig(self, q: th.Tensor) -> th.Tensor:
-        """``q (..., n) -> (..., n_positions)``: the observation's position entries (raw x, cos and sin of angles)."""
+        """``q (..., n) -> (..., n_features)``: raw x of a slide, cos and sin of an angle."""
         return self.features(q)
 
     def _cholesky(self, raw: th.Tensor) -> th.Tensor:
@@ -204,32 +208,38 @@ class LagrangianNetwork(WorldModel):
         return th.linalg.solve(mass, rhs[..., None]).squeeze(-1)  # (B, n, 1) -> (B, n)
 
     def vector_field(self, state: th.Tensor, force: th.Tensor) -> th.Tensor:
-        """d/dt (q, q_dot): ``(B, 2n), (B, n) -> (B, 2n)``."""
+        """d/dt (q, q_dot): ``(B, 2n), (B, n) -> (B, 2n)``; ``force`` is the action's, the joints' damping is added."""
         q, q_dot = state[..., : self.n], state[..., self.n :]
-        return th.cat([q_dot, self.acceleration(q, q_dot, force)], -1)
+        return th.cat([q_dot, self.acceleration(q, q_dot, force + self.spec.damping_force(q_dot))], -1)
 
     # -- the contract --------------------------------------------------------------------------------------------
     def encode(self, observations: th.Tensor) -> th.Tensor:
-        """``(B, k, obs_dim) -> (B, 2n)``: (q, q_dot) of the last frame, angles in (-pi, pi]."""
-        q, q_dot = self.spec.obs_to_generalized(observations[:, -1].to(self.obs_mean.dtype))
-        return th.cat([q, q_dot], -1)
+        """``(B, k, obs_dim) -> (B, 2n + n_carried)``: (q, q_dot) of the last frame, angles given by cos and sin in
+        (-pi, pi], then the carried entries."""
+        last = observations[:, -1].to(self.obs_mean.dtype)
+        q, q_dot = self.spec.obs_to_generalized(last)
+        return th.cat([q, q_dot, self.exogenous.carried(last)], -1)
 
     def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Ralston RK2 over one env dt, the action held: ``(B, 2n), (B, act_dim) -> (B, 2n)``.
+        """Ralston RK2 over one env dt, the action held: ``(B, 2n + c), (B, act_dim) -> (B, 2n + c)``.
 
-        k1 = f(x), k2 = f(x + 2/3 h k1), x' = x + h (k1 / 4 + 3 k2 / 4), with h = dt / substeps.
+        k1 = f(x), k2 = f(x + 2/3 h k1), x' = x + h (k1 / 4 + 3 k2 / 4), with h = dt / substeps; the c carried
+        entries are kept.
         """
         force = self.spec.generalized_force(action.to(latent.dtype))
         h = self.dt / self.substeps
+        state, carried = latent[..., : 2 * self.n], latent[..., 2 * self.n :]
         for _ in range(self.substeps):
-            k1 = self.vector_field(latent, force)
-            k2 = self.vector_field(latent + (2.0 / 3.0) * h * k1, force)
-            latent = latent + h * (0.25 * k1 + 0.75 * k2)
-        return latent
+            k1 = self.vector_field(state, force)
+            k2 = self.vector_field(state + (2.0 / 3.0) * h * k1, force)
+            state = state + h * (0.25 * k1 + 0.75 * k2)
+        return th.cat([state, carried], -1)
 
     def decode(self, latent: th.Tensor) -> th.Tensor:
-        """``(B, 2n) -> (B, obs_dim)`` in raw observation units."""
-        return self.spec.generalized_to_obs(latent[..., : self.n], latent[..., self.n :])
+        """``(B, 2n + c) -> (B, obs_dim)`` in raw observation units (the predicted entries from their head)."""
+        q, q_dot, carried = latent[..., : self.n], latent[..., self.n : 2 * self.n], latent[..., 2 * self.n :]
+        exogenous = self.exogenous.decode(self.trig(q), q_dot, carried, self.obs_mean, self.obs_std)
+        return self.spec.generalized_to_obs(q, q_dot, exogenous)
 
     def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """Open-loop error over the whole window ``(B, T + 1, obs_dim)`` in normalized units, averaged (like DNN's)."""
