@@ -160,7 +160,7 @@ def test_lnn_on_pendulum_v1_reads_the_task_coordinates_and_loads_without_env(tmp
     predicted = loaded.world_model.rollout(obs, actions)
     th.testing.assert_close(predicted, model.world_model.rollout(obs, actions), rtol=0, atol=0)
     with pytest.raises(WorldModelUnavailableError, match="Pendulum-v1"):
-        agent("InvertedPendulum-v5", world_model="lnn")  # no coordinates for this task
+        agent("Swimmer-v5", world_model="lnn")  # no coordinates for this task
 
 
 def test_same_seed_same_actions():

@@ -222,7 +222,7 @@ def test_damaged_archives_are_reported_as_damaged_naming_the_file_and_member(tmp
 # -- 7. the agents' own fixes in errors ----------------------------------------------------------------------------
 def test_errors_name_the_agents_own_fix():
     with pytest.raises(WorldModelUnavailableError, match=r"ACHGNDyna\(world_model='lnn'\) needs") as error:
-        ACHGNDyna("MlpPolicy", "InvertedDoublePendulum-v5", world_model="lnn", **{**FAST, "ensemble_size": 1})
+        ACHGNDyna("MlpPolicy", "Swimmer-v5", world_model="lnn", **{**FAST, "ensemble_size": 1})
     assert "env='pendulum'" in str(error.value) and "system=" not in str(error.value)
 
     class CellEnv(gym.Env):  # FrozenLake-like cells, with a continuous action

@@ -275,8 +275,8 @@ def test_pendulum_v1_whole_range_branches_start_at_speeds_its_resets_never_give(
 
 
 def test_branch_starts_that_cannot_work_are_refused_with_the_fix():
-    with pytest.raises(ValueError, match="InvertedPendulum-v5, which has no whole-range draw: pass a function"):
-        agent("InvertedPendulum-v5", world_model="dnn_residual", ensemble_size=1, n_elites=1,
+    with pytest.raises(ValueError, match="Swimmer-v5, which has no whole-range draw: pass a function"):
+        agent("Swimmer-v5", world_model="dnn_residual", ensemble_size=1, n_elites=1,
               branch_starts="whole_range")  # fmt: skip
     model = agent("pendulum", world_model="dnn_residual", ensemble_size=1, n_elites=1,
                   branch_starts=lambda n, rng: np.zeros((n, 2)))  # fmt: skip

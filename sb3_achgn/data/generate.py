@@ -21,7 +21,9 @@ from tqdm.auto import tqdm
 from sb3_achgn.data.dataset import TrajectoryDataset
 from sb3_achgn.data.render import checked_view, render_frames
 from sb3_achgn.envs import ControlSystemEnv, get_physics_spec, make
+from sb3_achgn.envs.layouts import find_layout
 from sb3_achgn.envs.rewards import CART_MARGIN
+from sb3_achgn.envs.systems import find_system
 
 _ACTION_STREAM = 1  # seeds the action generator apart from the environment's reset generator
 _STATE_STREAM = 2  # seeds the whole-range initial states apart from both
@@ -182,7 +184,7 @@ def generate_trajectories(
 ) -> TrajectoryDataset:
     """Simulate ``n_trajectories`` trajectories of ``length`` steps with ``mujoco.rollout``.
 
-    :param system: short name or Gymnasium id of one of the seven systems.
+    :param system: short name or Gymnasium id of one of the seven systems, or of a task with a layout (below).
     :param n_trajectories: N.
     :param length: L, steps per trajectory.
     :param seed: seeds the reset distribution and the uniform actions; the same seed gives the same arrays.
@@ -198,7 +200,17 @@ def generate_trajectories(
         ``(N, L + 1, render, render, 3)`` uint8 frames of this size (:class:`~sb3_achgn.data.FrameRenderer`: about
         0.5 to 2 ms a frame on the CPU, so rendering, not simulation, sets the pace). The states are the same.
     :param render_extent: half-height of the rendered view in m (default :func:`~sb3_achgn.data.default_extent`).
+
+    A Gymnasium MuJoCo task with an observation layout (``"Reacher-v5"``, :func:`sb3_achgn.envs.declare_layout`)
+    is simulated by its own ``step`` instead (:func:`sb3_achgn.data.tasks.generate_task_trajectories`, no
+    rendering), its whole-range states drawn by :func:`sb3_achgn.data.tasks.sample_task_states`.
     """
+    if find_system(system) is None and find_layout(system) is not None:
+        if render is not None:
+            raise ValueError(f"render= draws the seven systems; {system} is a Gymnasium task (render it with its env)")
+        from sb3_achgn.data.tasks import generate_task_trajectories  # it builds on this module's checks
+
+        return generate_task_trajectories(system, n_trajectories, length, seed, actions, initial_states, progress)
     spec = get_physics_spec(system)
     if n_trajectories < 1 or length < 1:
         raise ValueError(f"n_trajectories and length must be positive, got {n_trajectories} and {length}")

@@ -16,6 +16,7 @@ import torch as th
 from sb3_achgn.data import sample_initial_states
 from sb3_achgn.dyna.imagination import ImaginedRollout, extend_buffer
 from sb3_achgn.dyna.keywords import horizon_at
+from sb3_achgn.envs.layouts import declared_layouts, find_layout, whole_range_observations
 from sb3_achgn.envs.task_functions import WHOLE_RANGE_TASKS
 from sb3_achgn.world_models import WorldModelEnsemble
 
@@ -61,8 +62,11 @@ class BranchingMixin:
             spec = self._physics_spec
             qpos, qvel = sample_initial_states(spec.name, n, seed=int(self._model_rng.integers(2**31)))
             return np.asarray(spec.generalized_to_obs(qpos, qvel))
-        if self.branch_starts == "whole_range":  # a Gymnasium task with a closed-form range (_check_branch_starts)
-            return self._task.whole_range(n, self._model_rng)
+        if self.branch_starts == "whole_range" and self._task is not None and self._task.whole_range is not None:
+            return self._task.whole_range(n, self._model_rng)  # a Gymnasium task with a closed-form range
+        if self.branch_starts == "whole_range":  # a task with an observation layout (_check_branch_starts)
+            seen = self.replay_buffer.observations[: self.replay_buffer.size()]  # (size, n_envs, obs_dim), a view
+            return whole_range_observations(find_layout(self._model_setting["env_id"]), n, self._model_rng, seen)
         drawn = np.asarray(self.branch_starts(n, self._model_rng))
         expected = (n, *self.observation_space.shape)
         finite = bool(np.all(np.isfinite(drawn)))
@@ -75,19 +79,26 @@ class BranchingMixin:
 
     def _check_branch_starts(self) -> None:
         """Refuse ``branch_starts="whole_range"`` where it has no meaning: frames, or an env that is neither one of
-        the seven systems nor a Gymnasium task with a closed-form range (``TaskFunctions.whole_range``)."""
+        the seven systems nor a Gymnasium task with a closed-form range (``TaskFunctions.whole_range``) or an
+        observation layout (:func:`sb3_achgn.envs.declare_layout`) that describes its observation."""
         if self.branch_starts != "whole_range":
             return
-        has_range = self._physics_spec is not None or (self._task is not None and self._task.whole_range is not None)
+        layout = find_layout(self._model_setting["env_id"])
+        has_range = (
+            self._physics_spec is not None
+            or (self._task is not None and self._task.whole_range is not None)
+            or (layout is not None and layout.spec.obs_dim == self._model_setting["obs_dim"])
+        )
         if has_range and not self.pixel_model:
             return
         env_id = self._model_setting["env_id"] or "this env"
         where = "frame stacks" if self.pixel_model else f"{env_id}, which has no whole-range draw"
         raise ValueError(
             f"branch_starts='whole_range' draws state vectors of the seven systems (sb3_achgn.data."
-            f"sample_initial_states) or of {', '.join(WHOLE_RANGE_TASKS)} (sb3_achgn.envs.task_functions); this "
-            f"agent sees {where}: pass a function (n, rng) -> (n, *obs_shape) raw observations, or "
-            "branch_starts='replay'"
+            f"sample_initial_states), of {', '.join(WHOLE_RANGE_TASKS)} (sb3_achgn.envs.task_functions) or of a "
+            f"MuJoCo task with an observation layout ({', '.join(declared_layouts())}; sb3_achgn.envs.declare_layout "
+            f"declares one); this agent sees {where}: pass a function (n, rng) -> (n, *obs_shape) raw observations, "
+            "or branch_starts='replay'"
         )
 
     def _rollout(self, n_branches: int) -> None:

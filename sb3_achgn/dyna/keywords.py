@@ -187,7 +187,8 @@ def check_dyna_keywords(agent: Any) -> None:
     starts = agent.branch_starts
     if not (callable(starts) or (isinstance(starts, str) and starts in BRANCH_STARTS)):
         raise ValueError(
-            f"branch_starts must be 'replay', 'whole_range' (the seven systems, {', '.join(WHOLE_RANGE_TASKS)}) or a "
+            f"branch_starts must be 'replay', 'whole_range' (the seven systems, {', '.join(WHOLE_RANGE_TASKS)}, "
+            "tasks with an observation layout) or a "
             f"function (n, rng) -> (n, *obs_shape) raw observations, got {starts!r}"
         )
     fraction = agent.branch_starts_fraction

@@ -70,7 +70,10 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         ``"whole_range"``, a ``branch_starts_fraction`` of them at states drawn over the whole reachable range of
         one of the seven systems (every angle on the circle, velocities over the system's typical range:
         :func:`sb3_achgn.data.sample_initial_states`) or of Pendulum-v1 (speeds up to its clip:
-        :func:`sb3_achgn.envs.task_functions.pendulum_whole_range`), the rest at replay states; or a function
+        :func:`sb3_achgn.envs.task_functions.pendulum_whole_range`) or of a MuJoCo task with an observation layout
+        (joint ranges, the circle for unlimited hinges, velocities over the replay buffer's range widened 1.5x,
+        exogenous entries from replay states: :func:`sb3_achgn.envs.layouts.whole_range_observations`), the rest
+        at replay states; or a function
         ``(n, rng) -> (n, *obs_shape)`` of raw observations (``rng`` a numpy Generator), used the same way. States
         the agent has not visited yet then get imagined transitions and rewards (docs/dyna.md, "Branches from
         states not visited"); raise ``clip_sigma`` with them, since it drops predictions far from the real data.

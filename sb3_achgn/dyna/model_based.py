@@ -27,7 +27,7 @@ from sb3_achgn.dyna.refits import RefitMixin
 from sb3_achgn.dyna.rewards import ImaginedRewardsMixin
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import SYSTEMS, PhysicsSpec, get_physics_spec
-from sb3_achgn.envs.task_functions import TASK_FUNCTIONS, task_functions
+from sb3_achgn.envs.task_functions import task_functions
 from sb3_achgn.world_models import (
     RefitResult,
     WorldModel,
@@ -43,8 +43,11 @@ from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_m
 from sb3_achgn.world_models.registry import (
     DEFAULT_WITHOUT_COORDINATES,
     WORLD_MODELS,
+    check_layout_size,
+    coordinates_of,
     default_world_model,
     task_coordinates,
+    tasks_with_coordinates,
     world_model_class,
 )
 
@@ -239,16 +242,18 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         else:
             cls, preset = world_model_class(self.world_model_name)
         params = {**preset, **self.world_model_kwargs}
-        found = task_coordinates(cls, self._task.env_id, params) if self._task is not None else None
+        found = task_coordinates(cls, self._model_setting["env_id"], params)
+        check_layout_size(found, self._model_setting["obs_dim"])
         if found is None and cls.needs_spec(params):
-            tasks = ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
+            tasks = tasks_with_coordinates()
             others = ", ".join(repr(n) for n, (c, p) in WORLD_MODELS.items() if not c.needs_spec(p))
             raise WorldModelUnavailableError(
                 f"{type(self).__name__}(world_model={self.world_model_name!r}) needs the system's generalized "
                 f"coordinates, actuated coordinates and action scale (a PhysicsSpec), which "
                 f"{self._model_setting['env_id'] or 'this env'} does not give. Pass an env that does: one of the "
-                f"seven systems ({', '.join(SYSTEMS)}, e.g. env='pendulum') or {tasks}; or a world model that runs "
-                f"on any env: world_model= one of {others}."
+                f"seven systems ({', '.join(SYSTEMS)}, e.g. env='pendulum') or {tasks}, or declare the env's "
+                f"observation layout (sb3_achgn.envs.declare_layout); or a world model that runs on any env: "
+                f"world_model= one of {others}."
             )
         return found
 
@@ -279,7 +284,9 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         # The closed forms read state vectors: an agent on frames learns its rewards and terminations.
         self._task = None if self.pixel_model else task_functions(setting["env_id"])
         if self._world_model_default:  # a new agent with no world model named; `load` restores the choice made
-            coordinates = spec if spec is not None else (self._task.coordinates if self._task is not None else None)
+            coordinates = spec if spec is not None else coordinates_of(setting["env_id"])
+            if coordinates is not None and coordinates.obs_dim != setting["obs_dim"]:
+                coordinates = None  # another layout than the env's: the models without coordinates (refused if named)
             self.world_model_name, why = default_world_model(coordinates, self.world_model_kwargs)
             self._world_model_default = False
             if self.world_model_name == DEFAULT_WITHOUT_COORDINATES:

@@ -228,31 +228,35 @@ def coordinate_bounds(
     observation space's bounds where they are finite, else the reference's range widened by ``widening``; a
     velocity: the observation space's bounds where finite, else the reference's range widened by ``widening``.
 
-    :param reference: real observations ``(N, obs_dim)`` (a replay buffer's).
+    :param reference: real observations ``(..., obs_dim)`` (a replay buffer's, read in place).
     """
     spec = layout.spec
-    reference = np.asarray(reference, dtype=np.float64).reshape(-1, spec.obs_dim)
-    if len(reference) == 0 or not np.all(np.isfinite(reference)):
-        raise ValueError("whole-range draws need finite real observations to take the velocity ranges from")
+    reference = np.asarray(reference).reshape(-1, spec.obs_dim)  # a view of a replay buffer's array: no copy
+    if len(reference) == 0:
+        raise ValueError("whole-range draws need real observations to take the velocity ranges from; got none")
     if not widening >= 1:
         raise ValueError(f"widening must be >= 1 (it widens the data's range), got {widening}")
-    q_ref, v_ref = spec.obs_to_generalized(reference)
     low, high = np.asarray(layout.obs_low), np.asarray(layout.obs_high)
+    position = [spec.obs_index("position", i) if spec.coordinates[i] == "slide" else 0 for i in range(spec.n)]
+    seen_low = reference.min(0).astype(np.float64)  # (obs_dim,)
+    seen_high = reference.max(0).astype(np.float64)
+    if not (np.all(np.isfinite(seen_low)) and np.all(np.isfinite(seen_high))):
+        raise ValueError("whole-range draws need finite real observations; these contain NaN or inf")
 
-    def widened(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        centre, half = (values.max(0) + values.min(0)) / 2, (values.max(0) - values.min(0)) / 2
+    def widened(columns: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        centre, half = (seen_high[columns] + seen_low[columns]) / 2, (seen_high[columns] - seen_low[columns]) / 2
         return centre - widening * half, centre + widening * half
 
-    q_low, q_high = widened(q_ref)
-    v_low, v_high = widened(v_ref)
+    q_low, q_high = widened(position)  # the slides' (the hinges' are replaced below)
+    v_low, v_high = widened(list(spec.velocity_indices))
     for i, kind in enumerate(spec.coordinates):
         joint_range = layout.mechanics.ranges[i]
         if joint_range is not None:
             q_low[i], q_high[i] = joint_range
         elif kind == "hinge":
             q_low[i], q_high[i] = -math.pi, math.pi
-        elif np.isfinite(low[spec.obs_index("position", i)]) and np.isfinite(high[spec.obs_index("position", i)]):
-            q_low[i], q_high[i] = low[spec.obs_index("position", i)], high[spec.obs_index("position", i)]
+        elif np.isfinite(low[position[i]]) and np.isfinite(high[position[i]]):
+            q_low[i], q_high[i] = low[position[i]], high[position[i]]
         index = spec.velocity_indices[i]
         if np.isfinite(low[index]) and np.isfinite(high[index]):
             v_low[i], v_high[i] = low[index], high[index]
@@ -274,7 +278,7 @@ def whole_range_observations(
     """``n`` observations ``(n, obs_dim)`` over the task's whole state range, float32: coordinates from
     :func:`draw_coordinates`, exogenous entries from random rows of ``reference`` (real observations, a replay
     buffer's), all of a row's together (a target and what goes with it)."""
-    reference = np.asarray(reference, dtype=np.float64).reshape(-1, layout.spec.obs_dim)
+    reference = np.asarray(reference).reshape(-1, layout.spec.obs_dim)
     q, q_dot = draw_coordinates(layout, n, rng, reference, widening)
-    rows = reference[rng.integers(len(reference), size=n)]
+    rows = reference[rng.integers(len(reference), size=n)].astype(np.float64)
     return layout.spec.generalized_to_obs(q, q_dot, layout.spec.exogenous(rows)).astype(np.float32)

@@ -82,7 +82,7 @@ class MujocoLagrangian:
                 if offset is None:
                     continue  # held at qpos0: no displacement
                 axis = th.as_tensor(model.jnt_axis[joint], dtype=q.dtype)
-                if model.jnt_type[joint] == mujoco.mjtJoint.mjJNT_SLIDE:
+                if int(model.jnt_type[joint]) == int(mujoco.mjtJoint.mjJNT_SLIDE):
                     position = position + rotation @ axis * offset
                 else:
                     anchor_local = th.as_tensor(model.jnt_pos[joint], dtype=q.dtype)

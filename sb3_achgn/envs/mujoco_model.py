@@ -63,18 +63,18 @@ def check_smooth_mechanics(model: mujoco.MjModel, what: str) -> None:
     free_or_ball = [
         mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint {j}"
         for j in range(model.njnt)
-        if model.jnt_type[j] in (mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_BALL)
+        if int(model.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL))
     ]
     if free_or_ball:
         problems.append(f"free or ball joints {free_or_ball} (rotations in 3D, not angles)")
-    flags = model.opt.disableflags
-    constraints_off = bool(flags & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
-    if not constraints_off and not flags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+    flags = int(model.opt.disableflags)
+    constraints_off = bool(flags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT))
+    if not constraints_off and not flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
         pairs = contact_pairs(model)
         if pairs:
             shown = ", ".join(f"{a}/{b}" for a, b in pairs[:4]) + (" ..." if len(pairs) > 4 else "")
             problems.append(f"enabled contacts between bodies ({len(pairs)} geom pairs can touch: {shown})")
-    if model.neq and not constraints_off and not flags & mujoco.mjtDisableBit.mjDSBL_EQUALITY:
+    if model.neq and not constraints_off and not flags & int(mujoco.mjtDisableBit.mjDSBL_EQUALITY):
         problems.append(f"{model.neq} equality constraints")
     if problems:
         raise NonSmoothMechanicsError(
@@ -92,7 +92,7 @@ def contact_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
     parent and child (unless the model switches that filter off)."""
     name = lambda g: mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom {g}"  # noqa: E731
     pairs = [(name(model.pair_geom1[i]), name(model.pair_geom2[i])) for i in range(model.npair)]
-    filter_parent = not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
+    filter_parent = not int(model.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
     weld = model.body_weldid
     for g1 in range(model.ngeom):
         for g2 in range(g1 + 1, model.ngeom):
@@ -126,10 +126,10 @@ def _actuation(model: mujoco.MjModel, joints: Sequence[int], what: str) -> tuple
     for a in range(model.nu):
         label = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"actuator {a}"
         motor = (
-            model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
-            and model.actuator_dyntype[a] == mujoco.mjtDyn.mjDYN_NONE
-            and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
-            and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+            int(model.actuator_trntype[a]) == int(mujoco.mjtTrn.mjTRN_JOINT)
+            and int(model.actuator_dyntype[a]) == int(mujoco.mjtDyn.mjDYN_NONE)
+            and int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED)
+            and int(model.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
         )
         if not motor:
             raise ValueError(

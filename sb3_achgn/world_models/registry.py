@@ -8,6 +8,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from sb3_achgn.envs.layouts import declared_layouts, find_layout
 from sb3_achgn.envs.systems import PhysicsSpec, get_physics_spec
 from sb3_achgn.envs.task_functions import TASK_FUNCTIONS, task_functions
 from sb3_achgn.world_models.base import WorldModel
@@ -50,14 +51,39 @@ def _from_env(env: gym.Env) -> tuple[int, int, float, PhysicsSpec | None]:
     return obs_dim, act_dim, dt, getattr(unwrapped, "physics_spec", None)
 
 
+def coordinates_of(env_id: str | None) -> PhysicsSpec | None:
+    """A Gymnasium task's coordinates: its closed forms' (``TaskFunctions.coordinates``, Pendulum-v1's) or its
+    declared observation layout's (:func:`sb3_achgn.envs.declare_layout`, built in for InvertedPendulum-v5,
+    InvertedDoublePendulum-v5 and Reacher-v5); None where it has neither."""
+    task = task_functions(env_id)
+    if task is not None and task.coordinates is not None:
+        return task.coordinates
+    layout = find_layout(env_id)
+    return layout.spec if layout is not None else None
+
+
+def tasks_with_coordinates() -> str:
+    """The Gymnasium ids with coordinates, for messages."""
+    tasks = [env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None]
+    return ", ".join([*tasks, *declared_layouts()])
+
+
 def task_coordinates(
     cls: type[WorldModel], env_id: str | None, params: Mapping[str, Any] | None = None
 ) -> PhysicsSpec | None:
-    """A Gymnasium task's coordinates (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a
-    :class:`PhysicsSpec` (``cls.needs_spec(params)``: the LNN, ``achgn_mech``'s time reversal); None for any other
-    model or task. ``params``: the model's hyperparameters, its registry preset included."""
-    task = task_functions(env_id) if cls.needs_spec(params or {}) else None
-    return task.coordinates if task is not None else None
+    """A Gymnasium task's coordinates (:func:`coordinates_of`) for a model that needs a :class:`PhysicsSpec`
+    (``cls.needs_spec(params)``: the LNN, ``achgn_mech``'s time reversal); None for any other model or task.
+    ``params``: the model's hyperparameters, its registry preset included."""
+    return coordinates_of(env_id) if cls.needs_spec(params or {}) else None
+
+
+def check_layout_size(spec: PhysicsSpec | None, obs_dim: int) -> None:
+    """Refuse a task's coordinates whose layout does not describe the env's observation (other env keywords)."""
+    if spec is not None and spec.obs_dim != obs_dim:
+        raise ValueError(
+            f"the observation layout of {spec.env_id} describes {spec.obs_dim} entries, but this env's observation "
+            f"has {obs_dim} (made with other keywords?): declare its layout with sb3_achgn.envs.declare_layout"
+        )
 
 
 DEFAULT_WITH_COORDINATES, DEFAULT_WITH_A_CART, DEFAULT_WITHOUT_COORDINATES = "achgn_coords", "achgn_mech", "achgn"
@@ -92,9 +118,8 @@ def default_world_model(spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | No
         reason = f"world_model_kwargs {foreign} are not {name!r}'s"
     else:
         reason = (
-            "the task has no coordinates (a PhysicsSpec: the seven systems, "
-            + ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
-            + ")"
+            f"the task has no coordinates (a PhysicsSpec: the seven systems, {tasks_with_coordinates()}; declare "
+            "a MuJoCo env's with sb3_achgn.envs.declare_layout)"
         )
     return DEFAULT_WITHOUT_COORDINATES, (
         f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the forms "
@@ -103,13 +128,12 @@ def default_world_model(spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | No
 
 
 def _spec_of(system: str | PhysicsSpec) -> PhysicsSpec:
-    """One of the seven systems by short name or id, or a Gymnasium task with coordinates (``"Pendulum-v1"``)."""
+    """One of the seven systems by short name or id, or a Gymnasium task with coordinates (``"Pendulum-v1"``, a
+    declared layout's id)."""
     if isinstance(system, PhysicsSpec):
         return system
-    task = task_functions(system.strip())
-    if task is not None and task.coordinates is not None:
-        return task.coordinates
-    return get_physics_spec(system)  # its error lists the valid names
+    found = coordinates_of(system.strip())
+    return found if found is not None else get_physics_spec(system)  # its error lists the valid names
 
 
 def make_world_model(
@@ -126,7 +150,7 @@ def make_world_model(
 
     :param name: a registry name (see :data:`WORLD_MODELS`).
     :param system: short name, id or :class:`PhysicsSpec` of one of the seven systems, or the id of a Gymnasium task
-        whose closed forms give its coordinates (``TaskFunctions.coordinates``: ``"Pendulum-v1"``).
+        with coordinates (:func:`coordinates_of`: ``"Pendulum-v1"``, ``"Reacher-v5"``, a declared layout's).
     :param env: any Gymnasium env with Box observations and actions and a ``dt`` (MuJoCo envs have one).
     :param kwargs: the model's hyperparameters, on top of the name's preset.
     """
@@ -140,14 +164,15 @@ def make_world_model(
         obs_dim, act_dim, dt, spec = _from_env(env)
         if spec is None:
             spec = task_coordinates(cls, env.spec.id if env.spec is not None else None, params)
+            check_layout_size(spec, obs_dim)
     if obs_dim is None or act_dim is None or dt is None:
         raise ValueError("make_world_model needs system=, env=, or all of obs_dim=, act_dim= and dt=")
     if cls.needs_spec(params) and spec is None:
         others = ", ".join(n for n, (c, p) in WORLD_MODELS.items() if not c.needs_spec(p))
-        tasks = ", ".join(env_id for env_id, task in TASK_FUNCTIONS.items() if task.coordinates is not None)
         raise WorldModelUnavailableError(
             f"{name} needs the system's generalized coordinates, actuated coordinates and action scale "
-            f"(a PhysicsSpec), which the seven sb3_achgn systems and {tasks} provide (system= or env=). "
+            f"(a PhysicsSpec), which the seven sb3_achgn systems and {tasks_with_coordinates()} provide (system= or "
+            "env=); declare a MuJoCo env's observation layout with sb3_achgn.envs.declare_layout. "
             f"Models that run anywhere: {others}."
         )
     model = cls(obs_dim, act_dim, dt, physics_spec=spec, **params)
