@@ -14,7 +14,7 @@ from sb3_achgn.envs import SYSTEMS, ControlSystemEnv, NonSmoothMechanicsError, d
 from sb3_achgn.envs.layouts import coordinate_bounds, whole_range_observations
 from sb3_achgn.envs.mujoco_lagrangian import MujocoLagrangian
 from sb3_achgn.envs.mujoco_model import MODELS_WITHOUT_COORDINATES, read_mechanics
-from sb3_achgn.world_models import WorldModelTrainer, evaluate, make_world_model
+from sb3_achgn.world_models import WorldModelTrainer, evaluate, load_world_model, make_world_model, save_world_model
 from sb3_achgn.world_models.registry import WORLD_MODELS
 
 TASKS = ("InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Reacher-v5")
@@ -134,7 +134,7 @@ def test_lnn_with_the_true_lagrangian_predicts_the_next_observation_and_carries_
     np.testing.assert_array_equal(predicted[:, carried], after[:, carried])  # exactly, on every transition
 
 
-def test_a_predicted_entry_is_learned_from_the_state():
+def test_a_predicted_entry_is_learned_from_the_state(tmp_path):
     """Reacher's fingertip-minus-target, a function of the arm's angles and the target: the LNN's head, fitted alone
     on states decoded from their encoding (the head's loss term, without the equations of motion to pay for)."""
     spec = find_layout("Reacher-v5").spec
@@ -162,6 +162,10 @@ def test_a_predicted_entry_is_learned_from_the_state():
         optimizer.step()
     with th.no_grad():
         assert error(test).median() < min(0.01, 0.2 * untrained)  # metres; the vector spans about +-0.4 m
+    again = load_world_model(save_world_model(model, tmp_path / "reacher.pt"))  # rebuilt from the task's id
+    assert again.physics_spec is spec
+    actions = th.rand(len(test), 3, 2, generator=generator) * 2 - 1
+    th.testing.assert_close(again.rollout(test, actions), model.rollout(test, actions), rtol=0, atol=0)
 
 
 # -- 4. whole-range draws ----------------------------------------------------------------------------------------

@@ -317,3 +317,18 @@ def test_a_report_whose_every_test_mae_is_infinite_is_still_written(tmp_path, mo
     assert [row["mae"] for row in report["rows"]] == [float("inf")]
     assert "inf ± inf" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "supervised_mae.png").stat().st_size > 0 and (tmp_path / "error_per_step.png").stat().st_size > 0
+
+
+def test_a_gymnasium_task_with_a_layout_runs_beside_a_system(tmp_path):
+    assert supervised.parse_systems_and_tasks("tasks") == [
+        "InvertedPendulum-v5",
+        "InvertedDoublePendulum-v5",
+        "Reacher-v5",
+    ]
+    with pytest.raises(ValueError, match="Unknown system 'Swimmer-v5'"):
+        supervised.parse_systems_and_tasks("Reacher-v5,Swimmer-v5")  # no layout: the systems' error, with their names
+    report = run(tmp_path, ["Reacher-v5", "pendulum"], ["lnn"], "--initial-states", "whole_range", "--length", "40")
+    assert report["systems"] == ["Reacher-v5", "pendulum"]
+    rows = {row["system"]: row for row in report["rows"]}
+    assert np.isfinite(rows["Reacher-v5"]["mae"]) and rows["Reacher-v5"]["paper_mae"] is None
+    assert (tmp_path / "models" / "Reacher-v5_lnn.pt").exists()

@@ -174,5 +174,5 @@ def test_a_gymnasium_task_with_coordinates_gives_the_observation_layout(tmp_path
     )
     assert dyna.world_model.physics_spec is task_functions("Pendulum-v1").coordinates
     with pytest.raises(WorldModelUnavailableError, match="Pendulum-v1"):  # a task without coordinates
-        make_world_model("achgn_mech", env=gym.make("InvertedPendulum-v5"), **SMALL)
+        make_world_model("achgn_mech", env=gym.make("Swimmer-v5"), **SMALL)
     assert make_world_model("achgn", env=env, **SMALL).physics_spec is None  # no time reversal: no spec needed

@@ -45,6 +45,7 @@ from sb3_achgn.benchmarks.protocol import (
 )
 from sb3_achgn.benchmarks.supervised_energy import hamiltonian_models, write_energy_report
 from sb3_achgn.benchmarks.supervised_results import LABELS, append_result, fmt, markdown_report, overall, read_results
+from sb3_achgn.envs.layouts import BUILTIN_LAYOUTS, find_layout
 from sb3_achgn.envs.registration import parse_systems
 from sb3_achgn.envs.systems import find_system
 from sb3_achgn.utils.cli import preset_cli
@@ -64,7 +65,8 @@ class SupervisedArgs:
     preset: str = "cpu"
     """Data sizes and budget: smoke, cpu or paper (read first: its values are every other flag's default)."""
     systems: str = "all"
-    """'all' or a comma-separated list, e.g. pendulum,cartpole."""
+    """'all' (the seven systems), 'tasks' (InvertedPendulum-v5, InvertedDoublePendulum-v5, Reacher-v5) or a
+    comma-separated list of systems and Gymnasium ids with an observation layout, e.g. pendulum,Reacher-v5."""
     models: str = "all"
     """'all' (Table 2's six), 'regularized' (achgn and Table 3's variants) or a comma-separated list."""
     output: Path | None = None
@@ -101,11 +103,12 @@ def read_world_model_kwargs(path: Path) -> dict[tuple[str, str], dict[str, Any]]
     found = {}
     for env, entry in entries.items() if isinstance(entries, dict) else ():
         spec = find_system(str(env))
-        if spec is not None and isinstance(entry, dict) and "world_model" in entry:
+        name = spec.name if spec is not None else (str(env) if find_layout(str(env)) is not None else None)
+        if name is not None and isinstance(entry, dict) and "world_model" in entry:
             kwargs = entry.get("world_model_kwargs") or {}
             if not isinstance(kwargs, dict):
                 raise ValueError(f"{path}: world_model_kwargs of {env} must be a mapping, got {kwargs!r}")
-            found[spec.name, str(entry["world_model"])] = dict(kwargs)
+            found[name, str(entry["world_model"])] = dict(kwargs)
     return found
 
 
@@ -148,10 +151,21 @@ def same_settings(stored: dict[str, Any], settings: dict[str, Any]) -> bool:
     return {**stored, **implicit} == settings
 
 
+def parse_systems_and_tasks(text: str) -> list[str]:
+    """:func:`parse_systems`, plus ``"tasks"`` and the ids of Gymnasium tasks with an observation layout (kept as
+    ids; their data come from the tasks' own ``step``: :func:`sb3_achgn.data.generate_trajectories`)."""
+    if text.strip().lower() == "tasks":
+        return list(BUILTIN_LAYOUTS)
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    tasks = [name for name in names if find_system(name) is None and find_layout(name) is not None]
+    systems = parse_systems(",".join(name for name in names if name not in tasks)) if len(tasks) < len(names) else []
+    return [name if name in tasks else systems.pop(0) for name in names]
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     _, args = preset_cli(SupervisedArgs, CLI_PRESETS, "cpu", argv, PROG, __doc__.splitlines()[0])
     try:
-        systems, models = parse_systems(args.systems), parse_models(args.models)
+        systems, models = parse_systems_and_tasks(args.systems), parse_models(args.models)
     except ValueError as error:
         fail(str(error))
     progress = show_progress() and not args.no_progress
@@ -236,8 +250,9 @@ def report(
         "hyperparameters are the registry's presets; the best model by validation MAE is tested."
     )
     markdown = markdown_report(rows, summary, systems, models, head)
-    if hamiltonian_models(models):
-        bar = tqdm(systems, desc="energy diagnostics", disable=not progress)
+    energy_systems = [system for system in systems if find_system(system) is not None]  # true energies: the seven's
+    if hamiltonian_models(models) and energy_systems:
+        bar = tqdm(energy_systems, desc="energy diagnostics", disable=not progress)
         states = {system: diagnostic_states(system, protocol) for system in bar}
         markdown += "\n" + write_energy_report(output, states, models)
     labels = {model: LABELS.get(model, model) for model in models}

@@ -1,5 +1,5 @@
-"""Batched trajectory generation for the seven systems, rendered frames (and environments observed through them),
-datasets and training/test windows."""
+"""Batched trajectory generation for the seven systems (and Gymnasium MuJoCo tasks with a layout), rendered frames
+(and environments observed through them), datasets and training/test windows."""
 
 from sb3_achgn.data.dataset import (
     GENERATOR_VERSION,
@@ -11,14 +11,13 @@ from sb3_achgn.data.dataset import (
 from sb3_achgn.data.generate import (
     CART_RANGE,
     INITIAL_STATE_DISTRIBUTIONS,
-    InitialStates,
     generate_trajectories,
     generate_with_env_loop,
     reset_states,
     sample_initial_states,
     system_energy,
-    uniform_actions,
 )
+from sb3_achgn.data.inputs import InitialStates, uniform_actions
 from sb3_achgn.data.pixel_env import PixelObservations, make_pixel_env
 from sb3_achgn.data.render import FRAME_SIZE, FrameRenderer, default_extent, render_frames, world_to_pixel
 

@@ -19,13 +19,14 @@ from mujoco import rollout
 from tqdm.auto import tqdm
 
 from sb3_achgn.data.dataset import TrajectoryDataset
+from sb3_achgn.data.inputs import InitialStates, checked_actions, checked_initial_states
 from sb3_achgn.data.render import checked_view, render_frames
+from sb3_achgn.data.tasks import generate_task_trajectories
 from sb3_achgn.envs import ControlSystemEnv, get_physics_spec, make
 from sb3_achgn.envs.layouts import find_layout
 from sb3_achgn.envs.rewards import CART_MARGIN
 from sb3_achgn.envs.systems import find_system
 
-_ACTION_STREAM = 1  # seeds the action generator apart from the environment's reset generator
 _STATE_STREAM = 2  # seeds the whole-range initial states apart from both
 _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
@@ -36,15 +37,6 @@ INITIAL_STATE_DISTRIBUTIONS = ("paper", "whole_range")
 CART_RANGE = CART_MARGIN
 """Half-width (m) of the whole-range cart positions. The reward's centring term is shaped on |x| <= 2 m (margin 2)
 and constant beyond, so this is where the cart's position matters to the task; the physics is the same at any x."""
-
-InitialStates = tuple[np.ndarray, np.ndarray]
-"""``(qpos (N, nq), qvel (N, nv))`` in MuJoCo's order: generalized coordinates and their velocities."""
-
-
-def uniform_actions(n: int, length: int, act_dim: int, seed: int) -> np.ndarray:
-    """Actions ``(n, length, act_dim)``, uniform in [-1, 1], float32 like the environments' action space."""
-    rng = np.random.default_rng([seed, _ACTION_STREAM])
-    return rng.uniform(-1.0, 1.0, size=(n, length, act_dim)).astype(np.float32)
 
 
 def reset_states(env: ControlSystemEnv, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,18 +101,6 @@ def sample_initial_states(
     return qpos, qvel
 
 
-def _checked_initial_states(initial_states: InitialStates, n: int, nq: int, nv: int) -> InitialStates:
-    fix = f"pass (qpos (N, nq), qvel (N, nv)) = ({(n, nq)}, {(n, nv)}), e.g. from sample_initial_states(system, {n})"
-    if not isinstance(initial_states, tuple | list) or len(initial_states) != 2:
-        raise ValueError(f"initial_states must be a pair of arrays: {fix}")
-    qpos, qvel = (np.array(array, dtype=np.float64) for array in initial_states)
-    if qpos.shape != (n, nq) or qvel.shape != (n, nv):
-        raise ValueError(f"initial_states have shapes {qpos.shape} and {qvel.shape}; {fix}")
-    if not (np.all(np.isfinite(qpos)) and np.all(np.isfinite(qvel))):
-        raise ValueError("initial_states contain NaN or inf; the simulators would be poisoned")
-    return qpos, qvel
-
-
 def system_energy(system: str, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     """The true energy E = T + V ``(...)`` of states ``qpos (..., nq)``, ``qvel (..., nv)``, computed by MuJoCo.
 
@@ -144,17 +124,6 @@ def system_energy(system: str, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray
         energy[i] = sum(env.energy())
     env.close()
     return energy.reshape(qpos.shape[:-1])
-
-
-def _checked_actions(actions: np.ndarray | None, n: int, length: int, act_dim: int, seed: int) -> np.ndarray:
-    if actions is None:
-        return uniform_actions(n, length, act_dim, seed)
-    actions = np.asarray(actions)
-    if actions.shape != (n, length, act_dim):
-        raise ValueError(f"actions must have shape (n, length, act_dim) = {(n, length, act_dim)}, got {actions.shape}")
-    if not np.all(np.isfinite(actions)):
-        raise ValueError("actions contain NaN or inf; the simulators would be poisoned")
-    return np.clip(actions, -1.0, 1.0)
 
 
 def physics_state_layout(model: mujoco.MjModel) -> tuple[int, slice, slice]:
@@ -208,8 +177,6 @@ def generate_trajectories(
     if find_system(system) is None and find_layout(system) is not None:
         if render is not None:
             raise ValueError(f"render= draws the seven systems; {system} is a Gymnasium task (render it with its env)")
-        from sb3_achgn.data.tasks import generate_task_trajectories  # it builds on this module's checks
-
         return generate_task_trajectories(system, n_trajectories, length, seed, actions, initial_states, progress)
     spec = get_physics_spec(system)
     if n_trajectories < 1 or length < 1:
@@ -217,7 +184,7 @@ def generate_trajectories(
     if render is not None:
         checked_view(spec.name, render, render_extent)  # before simulating
     given = actions is not None
-    actions = _checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
+    actions = checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
     env = ControlSystemEnv(spec.name)
     model = env.model
     if isinstance(initial_states, str):
@@ -225,7 +192,7 @@ def generate_trajectories(
     if initial_states is None:
         qpos, qvel = reset_states(env, n_trajectories, seed)
     else:
-        qpos, qvel = _checked_initial_states(initial_states, n_trajectories, model.nq, model.nv)
+        qpos, qvel = checked_initial_states(initial_states, n_trajectories, model.nq, model.nv)
     n_threads = n_threads or os.cpu_count() or 1
     thread_data = [mujoco.MjData(model) for _ in range(n_threads)]
 
@@ -272,10 +239,10 @@ def generate_with_env_loop(
     """
     spec = get_physics_spec(system)
     given = actions is not None
-    actions = _checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
+    actions = checked_actions(actions, n_trajectories, length, spec.act_dim, seed)
     env = make(spec.name, max_episode_steps=max(length, spec.episode_steps))
     if initial_states is not None:
-        initial_states = _checked_initial_states(initial_states, n_trajectories, spec.n, spec.n)
+        initial_states = checked_initial_states(initial_states, n_trajectories, spec.n, spec.n)
     observations = np.empty((n_trajectories, length + 1, spec.obs_dim))
     rewards = np.empty((n_trajectories, length))
     for i in range(n_trajectories):

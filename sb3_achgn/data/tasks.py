@@ -17,7 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from sb3_achgn.data.dataset import TrajectoryDataset
-from sb3_achgn.data.generate import _checked_actions, _checked_initial_states
+from sb3_achgn.data.inputs import checked_actions, checked_initial_states
 from sb3_achgn.envs.layouts import VELOCITY_WIDENING, TaskLayout, draw_coordinates, find_layout
 
 _STATE_STREAM = 2  # as sb3_achgn.data.generate's: whole-range states apart from the reset and action streams
@@ -95,14 +95,14 @@ def generate_task_trajectories(
     if n_trajectories < 1 or length < 1:
         raise ValueError(f"n_trajectories and length must be positive, got {n_trajectories} and {length}")
     given = actions is not None
-    actions = _checked_actions(actions, n_trajectories, length, layout.spec.act_dim, seed)
+    actions = checked_actions(actions, n_trajectories, length, layout.spec.act_dim, seed)
     if isinstance(initial_states, str):
         if initial_states not in ("paper", "whole_range"):
             raise ValueError(f"initial_states must be 'paper' or 'whole_range', got {initial_states!r}")
         initial_states = sample_task_states(env_id, n_trajectories, seed) if initial_states == "whole_range" else None
     env = gym.make(env_id).unwrapped  # no TimeLimit or termination: every trajectory has its full length
     if initial_states is not None:
-        initial_states = _checked_initial_states(initial_states, n_trajectories, env.model.nq, env.model.nv)
+        initial_states = checked_initial_states(initial_states, n_trajectories, env.model.nq, env.model.nv)
     observations = np.empty((n_trajectories, length + 1, layout.spec.obs_dim))
     rewards = np.empty((n_trajectories, length))
     for i in tqdm(range(n_trajectories), desc=f"{env_id}: rollout", disable=not progress, leave=False):
