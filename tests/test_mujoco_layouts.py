@@ -299,7 +299,7 @@ def test_the_agents_find_a_declared_layout_and_draw_whole_range_branches(arm_id)
     np.testing.assert_allclose(starts[:, 1] ** 2 + starts[:, 2] ** 2, 1.0, atol=1e-5)
     assert np.abs(starts[:, 0]).max() <= 2.5  # the elbow within its range
     default = ACHGNDyna("MlpPolicy", arm_id, learning_starts=10)
-    assert default.world_model_name == "achgn_coords"  # coordinates, no cart
+    assert default.world_model_name == "achgn_mech"  # a MuJoCo task's layout: the mechanical AC-HGN
 
 
 # -- 6. errors -----------------------------------------------------------------------------------------------------

@@ -90,25 +90,33 @@ DEFAULT_WITH_COORDINATES, DEFAULT_WITH_A_CART, DEFAULT_WITHOUT_COORDINATES = "ac
 """What the agents build when no world model is named: AC-HGN in its best measured form for the task
 (docs/world_models.md, "AC-HGN in the task's coordinates"). On the systems with a cart (a slide) ``achgn_coords``'s
 learned inverse mass matrix reached its floor in training (non-finite steps on cartpole and cart2pole, a diverged
-cart3pole on whole-range data), so there the mechanical AC-HGN, finite on all seven systems, is the default."""
+cart3pole on whole-range data), so there the mechanical AC-HGN, finite on all seven systems, is the default. On a
+MuJoCo task with a declared observation layout it is the default too: there ``achgn_coords`` diverged from its first
+steps on Reacher-v5 (its initial M(q) near-singular under 200 N m torques) and had non-finite steps on
+InvertedDoublePendulum-v5; ``achgn_mech`` trained on both, and on InvertedPendulum-v5 had one non-finite step and
+test rollouts that overflowed on whole-range data, whose steps are nearly all against a joint limit
+(docs/results/supervised-tasks-whole-range)."""
 
 
 def default_world_model(spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | None = None) -> tuple[str, str]:
     """The registry name an agent builds with ``world_model=None`` for a task with coordinates ``spec`` (None: none),
     and why (a line for the log).
 
-    ``achgn_coords`` where the task has coordinates and no cart, ``achgn_mech`` where it has a cart, provided every
-    keyword in ``kwargs`` is the chosen model's own; else ``achgn``, the AC-HGN that learns its phase space.
+    ``achgn_coords`` where the task has coordinates and no cart, ``achgn_mech`` where it has a cart or a declared
+    observation layout (``spec.layout``: a Gymnasium MuJoCo task's), provided every keyword in ``kwargs`` is the
+    chosen model's own; else ``achgn``, the AC-HGN that learns its phase space.
     """
     if spec is not None:
-        name = DEFAULT_WITH_A_CART if spec.has_cart else DEFAULT_WITH_COORDINATES
+        mechanical = spec.has_cart or bool(spec.layout)
+        name = DEFAULT_WITH_A_CART if mechanical else DEFAULT_WITH_COORDINATES
         cls, _ = world_model_class(name)
         own = set(inspect.signature(cls.__init__).parameters)
         foreign = sorted(set(kwargs or {}) - own)
         if not foreign:
+            why = "a cart" if spec.has_cart else "a MuJoCo task's layout"
             form = (
-                "the mechanical AC-HGN (a cart: docs/world_models.md)"
-                if spec.has_cart
+                f"the mechanical AC-HGN ({why}: docs/world_models.md)"
+                if mechanical
                 else ("AC-HGN in the task's coordinates")
             )
             return name, (
