@@ -91,8 +91,10 @@ def test_the_true_lagrangian_read_from_the_model_is_mujocos():
 
 # -- 3. LNN with the true Lagrangian predicts the real envs' next observations ------------------------------------
 # Max error over 300 whole-range transitions on which no joint limit acts (and, InvertedDoublePendulum, no velocity
-# reaches the observation's clip at 10), with 4 Ralston substeps per env step; MuJoCo integrates with RK4.
-BOUNDS = {"InvertedPendulum-v5": 5e-3, "InvertedDoublePendulum-v5": 5e-2, "Reacher-v5": 1e-4}
+# reaches the observation's clip at 10), with 8 Ralston substeps per env step; MuJoCo integrates with RK4. Measured:
+# 5.4e-4, 2.9e-2 (the fast second pole) and 4e-6; each falls 4x per doubling of the substeps (the integrator's
+# order: what is left is integration error, not a difference in the mechanics).
+BOUNDS = {"InvertedPendulum-v5": 1e-3, "InvertedDoublePendulum-v5": 5e-2, "Reacher-v5": 1e-5}
 
 
 def real_transitions(task: str, n: int = 300) -> tuple[np.ndarray, ...]:
@@ -123,7 +125,7 @@ def test_lnn_with_the_true_lagrangian_predicts_the_next_observation_and_carries_
     layout = find_layout(task)
     spec, env_model = layout.spec, gym.make(task).unwrapped.model
     truth = MujocoLagrangian(env_model, layout.mechanics.qpos_index)
-    model = make_world_model("lnn", system=spec, mass_matrix=truth.mass_matrix, potential=truth.potential, substeps=4)
+    model = make_world_model("lnn", system=spec, mass_matrix=truth.mass_matrix, potential=truth.potential, substeps=8)
     before, actions, after, smooth = real_transitions(task)
     with th.no_grad():
         predicted = model.double().rollout(th.as_tensor(before), th.as_tensor(actions)[:, None])[:, 1].numpy()
@@ -189,6 +191,7 @@ def test_generate_trajectories_starts_a_task_at_the_given_states():
     data = generate_trajectories("InvertedDoublePendulum-v5", 6, 3, seed=2, initial_states=(qpos, qvel))
     q, _ = find_layout("InvertedDoublePendulum-v5").spec.obs_to_generalized(data.observations[:, 0])
     np.testing.assert_allclose(q, qpos, atol=1e-12)
+    assert np.abs(qvel).max() <= 10  # the layout's bounds: the env clips its observed velocities there
     assert np.abs(q[:, 1:]).max() > 2.5 and (np.abs(q[:, 0]) <= 1).all()  # hinges over the circle, the cart on its rail
     assert data.dt == 0.05 and data.observations.shape == (6, 4, 9)
 

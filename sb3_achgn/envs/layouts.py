@@ -52,7 +52,8 @@ class TaskLayout:
     mechanics: Mechanics
     frame_skip: int
     obs_low: tuple[float, ...]
-    """The observation space's bounds (``-inf`` / ``inf`` where unbounded, as MuJoCo envs' usually are)."""
+    """The observation space's bounds (``-inf`` / ``inf`` where unbounded, as MuJoCo envs' usually are), narrowed by
+    :func:`declare_layout`'s ``bounds``."""
     obs_high: tuple[float, ...]
 
 
@@ -64,6 +65,7 @@ BUILTIN_LAYOUTS: dict[str, dict[str, Any]] = {
         "positions": {"slider": 0, "hinge": (3, 1), "hinge2": (4, 2)},
         "velocities": {"slider": 5, "hinge": 6, "hinge2": 7},
         "predicted": (8,),
+        "bounds": {index: (-10.0, 10.0) for index in (5, 6, 7, 8)},
     },
     # obs = (cos q, sin q, target xy, qvel of the arm, (fingertip - target) xy)
     "Reacher-v5": {
@@ -131,6 +133,7 @@ def declare_layout(
     carried: Sequence[int] = (),
     predicted: Sequence[int] = (),
     *,
+    bounds: Mapping[int, tuple[float, float]] | None = None,
     env_id: str | None = None,
     register: bool = True,
 ) -> PhysicsSpec:
@@ -147,6 +150,8 @@ def declare_layout(
     :param carried: indices of exogenous entries a model carries unchanged through a rollout (a target).
     :param predicted: indices of exogenous entries a model predicts from the state with a small learned head (a
         fingertip-to-target vector, a constraint force).
+    :param bounds: index -> ``(low, high)`` for entries the env clips where its observation space does not say so
+        (InvertedDoublePendulum-v5's velocities, clipped to +-10): whole-range draws stay within them.
     :param env_id: the id to register the layout under (default: the env's ``spec.id``).
     :param register: register it, so that the agents and ``make_world_model(env=...)`` find it by the env's id.
     :raises ValueError: a layout that does not match the observation (an index out of range, an entry named twice
@@ -158,7 +163,7 @@ def declare_layout(
     instance = gym.make(env) if made else env
     try:
         env_id = env_id or (instance.spec.id if instance.spec is not None else None)
-        layout = _declare(instance, env_id, positions, velocities, carried, predicted)
+        layout = _declare(instance, env_id, positions, velocities, carried, predicted, bounds or {})
     finally:
         if made:
             instance.close()
@@ -176,6 +181,7 @@ def _declare(
     velocities: Mapping[str, int],
     carried: Sequence[int],
     predicted: Sequence[int],
+    bounds: Mapping[int, tuple[float, float]],
 ) -> TaskLayout:
     what = env_id or type(env.unwrapped).__name__
     model = getattr(env.unwrapped, "model", None)
@@ -200,9 +206,15 @@ def _declare(
         gravity=mechanics.gravity, init_qpos=tuple(float(model.qpos0[i]) for i in mechanics.qpos_index),
         episode_steps=int(max_steps or 1000), layout=entries, damping=mechanics.damping, joint_names=mechanics.joints,
     )  # fmt: skip
-    low, high = (tuple(float(x) for x in bound) for bound in (space.low, space.high))
+    low, high = np.array(space.low, dtype=np.float64), np.array(space.high, dtype=np.float64)
+    for index, (entry_low, entry_high) in bounds.items():
+        if not 0 <= index < len(low) or not entry_low < entry_high:
+            raise ValueError(
+                f"{what}: bounds must map observation indices to (low, high), got {index}: {entry_low, entry_high}"
+            )
+        low[index], high[index] = max(low[index], entry_low), min(high[index], entry_high)
     frame_skip = int(getattr(env.unwrapped, "frame_skip", 1))
-    return TaskLayout(env_id, spec, mechanics, frame_skip, low, high)
+    return TaskLayout(env_id, spec, mechanics, frame_skip, tuple(low.tolist()), tuple(high.tolist()))
 
 
 def find_layout(env_id: str | None) -> TaskLayout | None:
