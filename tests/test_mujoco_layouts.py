@@ -53,6 +53,8 @@ def test_the_tasks_mechanics_are_their_models():
     assert (reacher.coordinates, reacher.actuated, reacher.action_scale) == (("hinge", "hinge"), (0, 1), (200.0, 200.0))
     assert (reacher.gravity, reacher.joint_names, reacher.carried_indices) == (0.0, ("joint0", "joint1"), (4, 5))
     assert find_layout(TASKS[2]).mechanics.ranges == (None, (-3.0, 3.0))
+    with pytest.raises(ValueError, match="has no swing-up reward; the task's reward is its env's"):
+        reacher.reward(np.zeros((1, 10)), np.zeros((1, 2)), np.zeros((1, 10)))
 
 
 @pytest.mark.parametrize("task", TASKS)

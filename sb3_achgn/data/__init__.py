@@ -20,6 +20,7 @@ from sb3_achgn.data.generate import (
 from sb3_achgn.data.inputs import InitialStates, uniform_actions
 from sb3_achgn.data.pixel_env import PixelObservations, make_pixel_env
 from sb3_achgn.data.render import FRAME_SIZE, FrameRenderer, default_extent, render_frames, world_to_pixel
+from sb3_achgn.data.tasks import generate_task_trajectories, sample_task_states
 
 __all__ = [
     "CART_RANGE",
@@ -34,12 +35,14 @@ __all__ = [
     "TrajectoryDataset",
     "Windows",
     "default_extent",
+    "generate_task_trajectories",
     "generate_trajectories",
     "generate_with_env_loop",
     "make_pixel_env",
     "render_frames",
     "reset_states",
     "sample_initial_states",
+    "sample_task_states",
     "system_energy",
     "uniform_actions",
     "world_to_pixel",

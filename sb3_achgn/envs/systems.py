@@ -283,6 +283,11 @@ class PhysicsSpec:
 
     def reward(self, obs: Any, action: Any, next_obs: Any) -> Any:
         """Batched reward of transitions, numpy or torch: see :func:`sb3_achgn.envs.rewards.swing_up_reward`."""
+        if self.layout:
+            raise ValueError(
+                f"{self.name}: a spec with its own observation layout (a Gymnasium task's) has no swing-up reward; the "
+                "task's reward is its env's (closed forms: sb3_achgn.envs.task_functions)"
+            )
         return swing_up_reward(self, obs, action, next_obs)
 
 
