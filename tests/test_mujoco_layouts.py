@@ -320,6 +320,20 @@ def test_layouts_that_do_not_match_the_observation_are_refused(arm_id):
         declare_layout(env, **{**ARM_LAYOUT, "velocities": {"shoulder": 5}}, register=False)
     with pytest.raises(ValueError, match="has no joint 'wrist'"):
         declare_layout(env, positions={"wrist": 0}, velocities={"wrist": 5}, register=False)
+    with pytest.raises(ValueError, match="pass env_id= to register its layout"):
+        declare_layout(env.unwrapped.__class__(**env.spec.kwargs), **ARM_LAYOUT)  # an instance made without an id
+    model = env.unwrapped.model
+    motors = [model.actuator_gear.copy(), model.actuator_ctrlrange.copy(), model.actuator_biastype.copy()]
+    try:
+        model.actuator_ctrlrange[1] = (-1.0, 2.0)
+        with pytest.raises(ValueError, match=r"control range \[-1.0, 2.0\]; .* symmetric about 0"):
+            declare_layout(env, **ARM_LAYOUT, register=False)
+        model.actuator_ctrlrange[1] = (-1.0, 1.0)
+        model.actuator_biastype[0] = mujoco.mjtBias.mjBIAS_AFFINE  # a position servo, not a motor
+        with pytest.raises(ValueError, match="is not a motor on a joint"):
+            declare_layout(env, **ARM_LAYOUT, register=False)
+    finally:
+        model.actuator_gear[:], model.actuator_ctrlrange[:], model.actuator_biastype[:] = motors
 
     class Wider(gym.ObservationWrapper):  # the same id, one more entry than its layout describes
         def __init__(self, env):
