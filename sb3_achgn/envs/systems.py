@@ -40,7 +40,8 @@ class ObsEntry(NamedTuple):
 
 @dataclass(frozen=True)
 class PhysicsSpec:
-    """What is known about one of the seven systems, independent of the simulator.
+    """What is known about one of the seven systems (or a Gymnasium MuJoCo task with a declared layout,
+    :func:`sb3_achgn.envs.declare_layout`), independent of the simulator.
 
     Generalized coordinates are in MuJoCo's ``qpos`` order: the cart's slide joint ``x`` first (where
     there is a cart), then the hinge angles, each relative to the previous link, with 0 = upright.
@@ -175,6 +176,18 @@ class PhysicsSpec:
                 return index
         raise KeyError(f"{self.name} has no observation entry {kind!r} for coordinate {coordinate}")
 
+    @cached_property
+    def _position_sources(self) -> tuple[tuple[int | None, int | None, int | None], ...]:
+        """Per coordinate, ``(raw index, None, None)`` or ``(None, cos index, sin index)`` in the observation."""
+        sources = []
+        for i in range(self.n):
+            kinds = {entry.kind for entry in self.observation_layout if entry.coordinate == i}
+            if "position" in kinds:
+                sources.append((self.obs_index("position", i), None, None))
+            else:
+                sources.append((None, self.obs_index("cos", i), self.obs_index("sin", i)))
+        return tuple(sources)
+
     def _indices(self, *kinds: str) -> tuple[int, ...]:
         return tuple(index for index, entry in enumerate(self.observation_layout) if entry.kind in kinds)
 
@@ -207,13 +220,10 @@ class PhysicsSpec:
         they are.
         """
         xp = array_namespace(obs)
-        q = []
-        for i in range(self.n):
-            kinds = {entry.kind for entry in self.observation_layout if entry.coordinate == i}
-            if "position" in kinds:
-                q.append(obs[..., self.obs_index("position", i)])
-            else:
-                q.append(xp.arctan2(obs[..., self.obs_index("sin", i)], obs[..., self.obs_index("cos", i)]))
+        q = [
+            obs[..., raw] if raw is not None else xp.arctan2(obs[..., sin], obs[..., cos])
+            for raw, cos, sin in self._position_sources
+        ]
         if not self.layout:  # the canonical layout: the velocities are the last n entries
             return xp.stack(q, -1), obs[..., self.n_positions :]
         return xp.stack(q, -1), obs[..., list(self.velocity_indices)]
