@@ -124,9 +124,7 @@ def real_transitions(task: str, n: int = 300) -> tuple[np.ndarray, ...]:
 
 @pytest.mark.parametrize("task", TASKS)
 def test_lnn_with_the_true_lagrangian_predicts_the_next_observation_and_carries_the_exogenous_entries(task):
-    layout = find_layout(task)
-    spec, env_model = layout.spec, gym.make(task).unwrapped.model
-    truth = MujocoLagrangian(env_model, layout.mechanics.qpos_index)
+    spec, truth = find_layout(task).spec, MujocoLagrangian.of_task(task)
     model = make_world_model("lnn", system=spec, mass_matrix=truth.mass_matrix, potential=truth.potential, substeps=8)
     before, actions, after, smooth = real_transitions(task)
     with th.no_grad():

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 import torch as th
 from torch.func import jacfwd, vmap
+
+from sb3_achgn.envs.layouts import find_layout
 
 
 def _quaternion_matrix(quat: np.ndarray) -> np.ndarray:
@@ -66,6 +69,20 @@ class MujocoLagrangian:
         self._stiffness = th.as_tensor(model.jnt_stiffness[self._joints], dtype=f64)
         self._spring = th.as_tensor(model.qpos_spring[list(qpos_index)], dtype=f64)
         self._qpos0 = model.qpos0.copy()
+
+    @classmethod
+    def of_task(cls, env_id: str) -> MujocoLagrangian:
+        """The true Lagrangian of a task with an observation layout (:func:`sb3_achgn.envs.find_layout`), in its
+        coordinates: ``make_world_model("lnn", system=env_id, mass_matrix=L.mass_matrix, potential=L.potential)`` is
+        an LNN that knows the task's mechanics (an oracle)."""
+        layout = find_layout(env_id)
+        if layout is None:
+            raise ValueError(f"{env_id} has no observation layout; declare one with sb3_achgn.envs.declare_layout")
+        env = gym.make(env_id)
+        try:
+            return cls(env.unwrapped.model, layout.mechanics.qpos_index)
+        finally:
+            env.close()
 
     def _bodies(self, q: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Centres of mass ``(nbody, 3)`` and inertial frames ``(nbody, 3, 3)`` in the world at one ``q (n,)``."""
