@@ -258,7 +258,7 @@ def arm_id(tmp_path_factory):
     gym.registry.pop("TestArm-v0")
 
 
-def test_a_declared_env_trains_the_lnn_and_the_mechanical_achgn(arm_id):
+def test_a_declared_env_trains_the_lnn_and_the_mechanical_achgn_forms(arm_id):
     spec = find_layout(arm_id).spec
     assert (spec.coordinates, spec.action_scale, spec.dt, spec.damping) == (
         ("hinge", "hinge"),
@@ -272,6 +272,7 @@ def test_a_declared_env_trains_the_lnn_and_the_mechanical_achgn(arm_id):
     for name, kwargs, steps in (
         ("lnn", {**nets, "learning_rate": 3e-3}, 150),
         ("achgn_mech", {**nets, "hamiltonian_sizes": (32, 32), "latent_dim": 4, "learning_rate": None}, 400),
+        ("achgn_coords", {**nets, "hamiltonian_sizes": (32, 32), "learning_rate": 3e-3}, 150),
     ):
         th.manual_seed(0)
         learning_rate = kwargs.pop("learning_rate")
@@ -286,7 +287,7 @@ def test_a_declared_env_trains_the_lnn_and_the_mechanical_achgn(arm_id):
         assert trainer.nonfinite_steps == 0 and after < 0.8 * before, (name, before, after)
         with th.no_grad():  # the target rides through the rollout unchanged
             rollout = model.rollout(th.as_tensor(val.observations[:, 0]).float(), th.zeros(len(val.observations), 5, 2))
-        if name == "lnn":
+        if name != "achgn_mech":  # the coordinate models carry it in their latent state; AC-HGN decodes it
             th.testing.assert_close(rollout[..., 3:5], rollout[:, :1, 3:5].expand(-1, 6, -1), rtol=0, atol=0)
 
 
