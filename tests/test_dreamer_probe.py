@@ -65,3 +65,12 @@ def test_probe_rows_match_the_agent_and_leave_its_training_alone(tmp_path):
             np.linspace(0, len(actions) - probed.imagination_horizon - 1, dreamer_probe.PROBE_STATES).astype(int)
         ].mean()
     )
+
+
+def test_stopping_the_refits_keeps_the_first_model(tmp_path):
+    args = dreamer_probe.ProbeArgs(
+        system="pendulum", world_model="dnn", seed=0, timesteps=120, every=60, output=tmp_path, kwargs=TINY,
+        stop_refits_at=61,
+    )  # fmt: skip
+    frame = dreamer_probe.run(args)
+    assert list(frame["refits"]) == [0, 1]  # the refit at step 60 and none of those due at 90 and 120

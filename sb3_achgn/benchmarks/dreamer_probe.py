@@ -52,6 +52,8 @@ class ProbeArgs:
         ]
     )  # fmt: skip
     """ACHGNDreamer keywords as KEY=VALUE (default: the RL benchmark's Dreamer runs, one model update per step)."""
+    stop_refits_at: int | None = None
+    """From this step on, no more refits (an intervention: does the fall come with a refit?); None: refits go on."""
     torch_threads: int = 1
     """Torch threads."""
 
@@ -143,6 +145,8 @@ def run(args: ProbeArgs) -> pd.DataFrame:
             self.refits, self.last = 0, None
 
         def _on_step(self) -> bool:
+            if args.stop_refits_at is not None and self.num_timesteps == args.stop_refits_at:
+                agent.model_train_freq = args.timesteps + 1  # no refit is due again within the run
             if agent.last_refit is not self.last:
                 self.last, self.refits = agent.last_refit, self.refits + 1
             if self.num_timesteps % args.every == 0:
