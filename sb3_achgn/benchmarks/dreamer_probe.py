@@ -24,6 +24,7 @@ import torch as th
 import tyro
 
 from sb3_achgn.utils.cli import parse_assignments
+from sb3_achgn.utils.progress import show_progress
 
 PROBE_STATES = 32
 """States of each evaluation episode the actor and critic are read on (evenly spaced)."""
@@ -153,7 +154,7 @@ def run(args: ProbeArgs) -> pd.DataFrame:
                 rows.append({**probe(agent, eval_env, self.num_timesteps), "refits": self.refits})
             return True
 
-    agent.learn(args.timesteps, callback=Probe(), progress_bar=True)
+    agent.learn(args.timesteps, callback=Probe(), progress_bar=show_progress())
     frame = pd.DataFrame(rows)
     args.output.mkdir(parents=True, exist_ok=True)
     frame.to_csv(args.output / "probe.csv", index=False)
@@ -164,7 +165,8 @@ def run(args: ProbeArgs) -> pd.DataFrame:
 
 
 def plot(frame: pd.DataFrame, args: ProbeArgs, path: Path) -> None:
-    """Return, actor |μ| and saturation, value against return-to-go, model error; refits as vertical lines."""
+    """Return, actor |μ| and saturation, value against return-to-go, model error; a vertical line at the first probe
+    after each refit."""
     from sb3_achgn.utils.figures import subplots
 
     fig, axes = subplots(4, 1, figsize=(7.0, 9.0), sharex=True)
@@ -188,7 +190,8 @@ def plot(frame: pd.DataFrame, args: ProbeArgs, path: Path) -> None:
     for ax in axes:
         for step in refits:
             ax.axvline(step, color="0.8", linewidth=0.8)
-    axes[0].set_title(f"ACHGNDreamer ({args.world_model}) on {args.system}, seed {args.seed}; grey: refits")
+    title = f"ACHGNDreamer ({args.world_model}) on {args.system}, seed {args.seed}"
+    axes[0].set_title(f"{title}; grey: the first probe after a refit", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
