@@ -2,6 +2,8 @@
 
 import os
 
+import mujoco
+import numpy as np
 import pytest
 import torch as th
 
@@ -43,3 +45,19 @@ def one_thread():
     th.set_num_threads(1)
     yield
     th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def full_mass_matrix():
+    """MuJoCo's dense mass matrix ``(model, data) -> (nv, nv)``; ``mj_fullM`` takes ``(m, d, dst)`` from MuJoCo 4,
+    ``(m, dst, qM)`` before."""
+
+    def dense(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        full = np.zeros((model.nv, model.nv))
+        if int(mujoco.__version__.split(".")[0]) >= 4:
+            mujoco.mj_fullM(model, data, full)
+        else:
+            mujoco.mj_fullM(model, full, data.qM)
+        return full
+
+    return dense

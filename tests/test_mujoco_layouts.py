@@ -20,15 +20,6 @@ from sb3_achgn.world_models.registry import WORLD_MODELS
 TASKS = ("InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Reacher-v5")
 
 
-def full_mass_matrix(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    full = np.zeros((model.nv, model.nv))
-    if int(mujoco.__version__.split(".")[0]) >= 4:
-        mujoco.mj_fullM(model, data, full)
-    else:
-        mujoco.mj_fullM(model, full, data.qM)
-    return full
-
-
 # -- 1. the seven systems' specs, rebuilt from their MuJoCo models -----------------------------------------------------
 @pytest.mark.parametrize("name", list(SYSTEMS))
 def test_the_seven_systems_specs_rebuilt_from_their_mujoco_models_equal_the_typed_ones(name):
@@ -73,7 +64,7 @@ def test_a_layout_maps_the_envs_observations_to_its_state_and_back(task):
     np.testing.assert_allclose(spec.generalized_to_obs(q, q_dot, spec.exogenous(obs)), obs, atol=1e-12)
 
 
-def test_the_true_lagrangian_read_from_the_model_is_mujocos():
+def test_the_true_lagrangian_read_from_the_model_is_mujocos(full_mass_matrix):
     for task in (*TASKS, "cart2pole"):
         layout = find_layout(task)
         model = ControlSystemEnv(task).model if layout is None else gym.make(task).unwrapped.model

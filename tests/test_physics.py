@@ -137,16 +137,6 @@ def random_state(name: str, rng: np.random.Generator, x_max: float = 2.0) -> tup
     return q, rng.standard_normal(n)
 
 
-def full_mass_matrix(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    """MuJoCo's dense mass matrix; ``mj_fullM`` takes ``(m, d, dst)`` from MuJoCo 4, ``(m, dst, qM)`` before."""
-    full = np.zeros((model.nv, model.nv))
-    if int(mujoco.__version__.split(".")[0]) >= 4:
-        mujoco.mj_fullM(model, data, full)
-    else:
-        mujoco.mj_fullM(model, full, data.qM)
-    return full
-
-
 def expected_obs(name: str, q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.array(LAYOUT[name](q, v), dtype=np.float64)
 
@@ -182,7 +172,7 @@ def env(name: str):
 
 
 @pytest.mark.parametrize("name", list(SYSTEMS))
-def test_mass_matrix(name: str, env: ControlSystemEnv) -> None:
+def test_mass_matrix(name: str, env: ControlSystemEnv, full_mass_matrix) -> None:
     rng = np.random.default_rng(1)
     model, data = env.model, env.data
     for _ in range(5):
