@@ -175,7 +175,8 @@ def test_dreamer_entries_are_constructor_arguments_at_the_reference_ratios():
         if key not in ZOO_KEYS | {"world_model"}:
             attribute = getattr(built, key)
             assert getattr(attribute, "frequency", attribute) == value, key
-    assert built.world_model_name == config["default"]["world_model"]
+    assert config["default"]["world_model"] is None  # the constructor's default: chosen per task
+    assert built.world_model_name == "achgn_coords"
 
 
 @pytest.mark.parametrize("env_id", ENVS)

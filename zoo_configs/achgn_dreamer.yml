@@ -24,8 +24,9 @@ default: &dreamer
   target_update_interval: 100
   train_freq: 1
   gradient_steps: 1
-  # -- the world model: one AC-HGN, refit every episode with 10 updates per step
-  world_model: 'achgn'
+  # -- the world model: one AC-HGN, refit every episode with 10 updates per step; null is the constructor's default,
+  #    the best measured AC-HGN form for the task (AC-HGN in its coordinates; the mechanical AC-HGN with a cart)
+  world_model: null
   ensemble_size: 1
   n_elites: 1
   model_train_freq: 1000
