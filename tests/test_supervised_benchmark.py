@@ -12,6 +12,7 @@ import pytest
 from sb3_achgn.benchmarks import protocol, supervised
 from sb3_achgn.benchmarks import supervised_results as results
 from sb3_achgn.data import generate_trajectories
+from sb3_achgn.envs import SYSTEMS as SEVEN_SYSTEMS
 from sb3_achgn.utils.cli import preset_cli
 from sb3_achgn.world_models import (
     PAPER_MODELS,
@@ -325,6 +326,11 @@ def test_a_gymnasium_task_with_a_layout_runs_beside_a_system(tmp_path):
         "InvertedDoublePendulum-v5",
         "Reacher-v5",
     ]
+    # "all" is the seven systems (the command line's default), in their order, names beside ids kept in place
+    assert supervised.parse_systems_and_tasks("all") == list(SEVEN_SYSTEMS)
+    assert supervised.parse_systems_and_tasks("Reacher-v5,cartpole,sb3_achgn/Pendulum-v0") == [
+        "Reacher-v5", "cartpole", "pendulum",
+    ]  # fmt: skip
     with pytest.raises(ValueError, match="Unknown system 'Swimmer-v5'"):
         supervised.parse_systems_and_tasks("Reacher-v5,Swimmer-v5")  # no layout: the systems' error, with their names
     report = run(tmp_path, ["Reacher-v5", "pendulum"], ["lnn"], "--initial-states", "whole_range", "--length", "40")

@@ -156,6 +156,8 @@ def parse_systems_and_tasks(text: str) -> list[str]:
     ids; their data come from the tasks' own ``step``: :func:`sb3_achgn.data.generate_trajectories`)."""
     if text.strip().lower() == "tasks":
         return list(BUILTIN_LAYOUTS)
+    if text.strip().lower() == "all":
+        return parse_systems(text)
     names = [name.strip() for name in text.split(",") if name.strip()]
     tasks = [name for name in names if find_system(name) is None and find_layout(name) is not None]
     systems = parse_systems(",".join(name for name in names if name not in tasks)) if len(tasks) < len(names) else []
