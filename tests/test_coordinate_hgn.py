@@ -13,7 +13,6 @@ from sb3_achgn.world_models import (
     make_world_model,
     save_world_model,
 )
-from sb3_achgn.world_models.base import WorldModel
 
 
 def model(system: str = "cartpole", seed: int = 0, **kwargs):
@@ -93,8 +92,8 @@ def test_a_task_without_coordinates_is_refused_with_the_models_that_run_anywhere
 
 @pytest.mark.parametrize("system", ["pendulum", "cart2pole"])
 def test_the_rollout_is_the_contracts_step_by_step_one(system):
-    """The rollout hands each decoded state on to the next step instead of decoding it twice: bit for bit the
-    generic encode - step - decode loop of WorldModel.rollout, whose step decodes for itself."""
+    """The rollout hands each decoded state on to the next step (step_decoded) instead of decoding it twice: bit for
+    bit the contract's encode - step - decode loop, whose step decodes for itself."""
     net = model(system)
     with th.no_grad():
         net.action_net[-1].weight.normal_()  # a learned force that reads the decoded state
@@ -102,4 +101,9 @@ def test_the_rollout_is_the_contracts_step_by_step_one(system):
     q, q_dot = th.randn(6, spec.n, dtype=th.float64), th.randn(6, spec.n, dtype=th.float64)
     start = spec.generalized_to_obs(q, q_dot)
     actions = th.rand(6, 5, net.act_dim, dtype=th.float64) * 2 - 1
-    th.testing.assert_close(net.rollout(start, actions), WorldModel.rollout(net, start, actions), rtol=0, atol=0)
+    latent = net.encode(start[:, None])
+    expected = [net.decode(latent)]
+    for t in range(actions.shape[1]):
+        latent = net.step(latent, actions[:, t])
+        expected.append(net.decode(latent))
+    th.testing.assert_close(net.rollout(start, actions), th.stack(expected, 1), rtol=0, atol=0)

@@ -84,7 +84,9 @@ def evaluation_episode(agent: Any, env: Any, seed: int) -> tuple[np.ndarray, np.
 def probe(agent: Any, env: Any, step: int) -> dict[str, float]:
     """The probe's row at ``step`` (the module's docstring says what each entry is)."""
     from sb3_achgn.data.dataset import Windows
-    from sb3_achgn.world_models import evaluate
+    from sb3_achgn.dreamer.dreamer import SATURATED
+    from sb3_achgn.world_models import predict
+    from sb3_achgn.world_models.evaluation import score
 
     observations, actions, rewards = evaluation_episode(agent, env, 10_000 + step)
     horizon = agent.imagination_horizon
@@ -96,7 +98,7 @@ def probe(agent: Any, env: Any, step: int) -> dict[str, float]:
         mean, log_std, _ = agent.actor.get_action_dist_params(agent._policy_input(states))
         row["actor_mean_abs"] = float(mean.abs().mean())
         row["actor_log_std"] = float(log_std.mean())
-        row["action_saturation"] = float((th.tanh(mean).abs() > 0.95).float().mean())
+        row["action_saturation"] = float((th.tanh(mean).abs() > SATURATED).float().mean())
         row["value"] = float(agent.critic(agent._policy_input(states)).mean())
     if agent.last_refit is None:
         return row
@@ -110,12 +112,11 @@ def probe(agent: Any, env: Any, step: int) -> dict[str, float]:
         np.stack([actions[i : i + horizon] for i in starts]),
         np.stack([rewards[i : i + horizon] for i in starts]),
     )
-    per_step = evaluate(agent.world_model, windows).per_step
+    predictions = predict(agent.world_model, windows)  # (W, H + 1, obs_dim), once for the error and the reward
+    per_step = score(predictions, windows).per_step
     row["mae_1"], row["mae_16"] = float(per_step[0]), float(per_step[-1])
-    model = agent.world_model
+    predicted = th.as_tensor(predictions, dtype=th.float32)
     with th.no_grad():
-        start = th.as_tensor(windows.observations[:, :1]).to(model.obs_mean)
-        predicted = model.rollout(start, th.as_tensor(windows.actions).to(model.obs_mean)).float()
         env_actions = agent._to_env_action(th.as_tensor(windows.actions).flatten(0, 1))
         imagined = agent._imagined_reward(predicted[:, :-1].flatten(0, 1), env_actions, predicted[:, 1:].flatten(0, 1))
     row["imagined_reward"], row["real_reward"] = float(imagined.mean()), float(windows.rewards.mean())

@@ -56,16 +56,19 @@ def imagine(
         draw = th.randint(world_model.n_elites, (len(start),), generator=generator).to(start.device)
         member = world_model.elite_indices[draw]  # (B,): each trajectory's elite, for its whole length
     else:
-        offset = world_model.decoding_offset(start, latent)  # (B, obs_dim)
+        decoded = world_model.decode(latent)  # (B, obs_dim), handed on to each step (step_decoded)
+        offset = world_model.decoding_offset(start, latent, decoded)
     states, actions, log_probs = [start], [], []
     state = start
     for _ in range(horizon):
         action, log_prob = policy(state.float())
-        latent = world_model.step(latent, action.to(dtype))
         if ensemble:
+            latent = world_model.step(latent, action.to(dtype))
             state = world_model.decode_members(latent, offsets)[member, rows]  # (E, B, obs_dim) -> (B, obs_dim)
         else:
-            state = world_model.decode(latent) + offset
+            latent = world_model.step_decoded(latent, action.to(dtype), decoded)
+            decoded = world_model.decode(latent)
+            state = decoded + offset
         states.append(state)
         actions.append(action)
         log_probs.append(log_prob)

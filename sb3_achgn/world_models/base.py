@@ -136,21 +136,30 @@ class WorldModel(nn.Module, ABC):
         loss, metrics = self.loss_tensors(observations, actions)
         return loss, {key: float(value) for key, value in metrics.items()}
 
-    def decoding_offset(self, observation: th.Tensor, latent: th.Tensor) -> th.Tensor:
-        """``(B, obs_dim)`` added to every decoded state of a rollout that starts at ``observation`` (B, obs_dim)."""
+    def decoding_offset(self, observation: th.Tensor, latent: th.Tensor, decoded: th.Tensor | None = None) -> th.Tensor:
+        """``(B, obs_dim)`` added to every decoded state of a rollout that starts at ``observation`` (B, obs_dim);
+        ``decoded``: ``decode(latent)`` where the caller has it already."""
         if self.decoding == "delta":
-            return observation - self.decode(latent)
+            return observation - (self.decode(latent) if decoded is None else decoded)
         return th.zeros_like(observation)
+
+    def step_decoded(self, latent: th.Tensor, action: th.Tensor, decoded: th.Tensor) -> th.Tensor:
+        """:meth:`step` given ``decoded = decode(latent)``, which a rollout has at hand: a model whose step reads
+        the decoded observation (``achgn_coords``' action embedding) overrides this to decode once per state."""
+        del decoded
+        return self.step(latent, action)
 
     def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """Open-loop prediction ``(B, T + 1, obs_dim)`` from the first observation(s) and actions (B, T, act_dim)."""
         frames = self._frames(observations)
         latent = self.encode(frames)
-        offset = self.decoding_offset(frames[:, -1].to(latent.dtype), latent)
-        predictions = [self.decode(latent) + offset]
+        decoded = self.decode(latent)
+        offset = self.decoding_offset(frames[:, -1].to(latent.dtype), latent, decoded)
+        predictions = [decoded + offset]
         for t in range(actions.shape[1]):
-            latent = self.step(latent, actions[:, t])
-            predictions.append(self.decode(latent) + offset)
+            latent = self.step_decoded(latent, actions[:, t], decoded)
+            decoded = self.decode(latent)
+            predictions.append(decoded + offset)
         # T + 1 tensors (B, obs_dim) -> (B, T + 1, obs_dim)
         return th.stack(predictions, 1)
 

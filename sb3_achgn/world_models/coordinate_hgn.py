@@ -138,10 +138,11 @@ class CoordinateHamiltonianNetwork(WorldModel):
         return self.spec.damping_force(q_dot) * h
 
     def step(self, latent: th.Tensor, action: th.Tensor) -> th.Tensor:
-        return self._step(latent, action, self.decode(latent))
+        return self.step_decoded(latent, action, self.decode(latent))
 
-    def _step(self, latent: th.Tensor, action: th.Tensor, decoded: th.Tensor) -> th.Tensor:
-        """:meth:`step` given ``decoded = decode(latent)``, the observation the action embedding reads."""
+    def step_decoded(self, latent: th.Tensor, action: th.Tensor, decoded: th.Tensor) -> th.Tensor:
+        """:meth:`step` given ``decoded = decode(latent)``, the observation the action embedding reads (a rollout
+        hands it on: one metric evaluation fewer per step)."""
         q, p, carried = latent[..., : self.n], latent[..., self.n : 2 * self.n], latent[..., 2 * self.n :]
         action = action.to(latent.dtype)
         x_t = self.normalize_obs(decoded)
@@ -169,20 +170,6 @@ class CoordinateHamiltonianNetwork(WorldModel):
         q_dot = (self._inverse_mass(q) @ p[..., None]).squeeze(-1)
         exogenous = self.exogenous.decode(self.features(q), q_dot, carried, self.obs_mean, self.obs_std)
         return self.spec.generalized_to_obs(q, q_dot, exogenous)
-
-    def rollout(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """:meth:`WorldModel.rollout`, each decoded state handed on to the next step (which reads it) rather than
-        decoded twice: the same numbers, one metric evaluation fewer per step."""
-        frames = self._frames(observations)
-        latent = self.encode(frames)
-        decoded = self.decode(latent)
-        offset = frames[:, -1].to(latent.dtype) - decoded if self.decoding == "delta" else th.zeros_like(decoded)
-        predictions = [decoded + offset]
-        for t in range(actions.shape[1]):
-            latent = self._step(latent, actions[:, t], decoded)
-            decoded = self.decode(latent)
-            predictions.append(decoded + offset)
-        return th.stack(predictions, 1)  # T + 1 tensors (B, obs_dim) -> (B, T + 1, obs_dim)
 
     def loss_tensors(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """L1 open-loop error over the window ``(B, T + 1, obs_dim)`` in normalized units (as the LNN's)."""
