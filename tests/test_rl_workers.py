@@ -89,3 +89,24 @@ def test_workers_die_with_the_benchmark(signum, returncode, tmp_path):
         for pid in children:  # whatever this test started and outlived it
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_a_sigterm_while_the_pool_starts_ends_the_benchmark_with_143(monkeypatch):
+    # The race seen once in CI: SIGTERM landed while `submit` was starting the pool's manager thread, whose
+    # `shutdown` then raised "cannot join thread before it is started" and the benchmark exited with 1.
+    from concurrent.futures import process
+
+    from sb3_achgn.benchmarks.rl_workers import run_in_processes
+
+    start = process._ExecutorManagerThread.start
+
+    def start_after_a_sigterm(thread):
+        os.kill(os.getpid(), signal.SIGTERM)  # its handler runs before the next line, inside `submit`
+        start(thread)
+
+    monkeypatch.setattr(process._ExecutorManagerThread, "start", start_after_a_sigterm)
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as stopped:
+        list(run_in_processes(abs, [-1, -2], n_jobs=1))
+    assert stopped.value.code == 143
+    assert signal.getsignal(signal.SIGTERM) is previous  # the benchmark's handler is gone again

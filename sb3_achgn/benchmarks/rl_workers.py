@@ -85,8 +85,16 @@ def run_in_processes(function: Callable[[Any], Any], jobs: Iterable[Any], n_jobs
         initargs=(os.getpid(),),
     )  # fmt: skip
 
+    # A SIGTERM while the pool is being started is held till every job is submitted: raised inside `submit`, it
+    # can leave the pool's manager thread created but not started, which `shutdown` then cannot join.
+    held: list[int] = []
+    submitting = True
+
     def on_sigterm(signum: int, frame: Any) -> None:
         _signal_workers(pool)
+        if submitting:
+            held.append(signum)
+            return
         raise SystemExit(128 + signum)
 
     in_main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there only
@@ -94,6 +102,9 @@ def run_in_processes(function: Callable[[Any], Any], jobs: Iterable[Any], n_jobs
     finished = False
     try:
         futures: dict[Future[Any], Any] = {pool.submit(function, job): job for job in jobs}
+        submitting = False
+        if held:
+            raise SystemExit(128 + held[0])
         for future in as_completed(futures):
             yield futures[future], future.result()
         finished = True
