@@ -1,5 +1,8 @@
 """ACHGNDyna's MBPO machinery and the defects it once had: divergence, loading alone, n-step, VecNormalize, keywords."""
 
+import math
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -162,6 +165,7 @@ def test_under_vecnormalize_the_actor_sees_normalized_observations():
         ("model_batch_size", 0, "model_batch_size must be an integer of at least 1"),
         ("model_window", 0, "model_window must be an integer of at least 1"),
         ("clip_sigma", -1, "clip_sigma must be a positive number"),
+        ("clip_sigma", float("nan"), "clip_sigma must be a positive number"),
         ("branches_per_step", 0, "branches_per_step must be an integer of at least 1"),
         ("n_elites", 9, r"n_elites must be in \[1, ensemble_size=7\]"),
         ("real_ratio", 1.5, r"real_ratio must be in \[0, 1\]"),
@@ -283,6 +287,49 @@ def test_branch_starts_that_cannot_work_are_refused_with_the_fix():
     wrong_shape = r"must return 25 finite raw observations of shape \(25, 3\); it returned shape \(25, 2\)"
     with pytest.raises(ValueError, match=wrong_shape):
         model.learn(150)  # the first refresh, at the first refit (step 100): 50 branches, 25 of them drawn
+
+
+@pytest.mark.parametrize(
+    ("env", "world_model", "starts", "clip"),
+    [
+        ("Pendulum-v1", None, "whole_range", math.inf),  # achgn_coords, the default, reads the task's coordinates
+        ("pendulum", "lnn", "whole_range", math.inf),
+        ("cartpole", "achgn_mech", "whole_range", math.inf),
+        ("Pendulum-v1", "achgn", "replay", 10.0),  # learns its phase space
+        ("pendulum", "dnn_residual", "replay", 10.0),
+        ("Swimmer-v5", None, "replay", 10.0),  # no coordinates, no whole-range draw: the latent AC-HGN
+    ],
+)
+def test_branch_starts_and_clip_sigma_by_default_follow_the_world_model(env, world_model, starts, clip, tmp_path):
+    kwargs = {} if world_model is None else {"world_model": world_model}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Swimmer's fallback to the latent AC-HGN, tested elsewhere
+        model = ACHGNDyna("MlpPolicy", env, ensemble_size=1, n_elites=1, **kwargs)
+    assert (model.branch_starts, model.clip_sigma, model.model_env.clip_sigma) == (starts, clip, clip)
+    model.save(tmp_path / "agent")
+    loaded = ACHGNDyna.load(tmp_path / "agent")
+    assert (loaded.branch_starts, loaded.clip_sigma, loaded.model_env.clip_sigma) == (starts, clip, clip)
+
+
+def test_branch_starts_and_clip_sigma_given_are_kept_and_the_choice_is_printed(capsys):
+    model = ACHGNDyna("MlpPolicy", "Pendulum-v1", ensemble_size=1, n_elites=1, branch_starts="replay", clip_sigma=3.0)
+    assert (model.branch_starts, model.clip_sigma) == ("replay", 3.0)
+    model = ACHGNDyna("MlpPolicy", "Pendulum-v1", ensemble_size=1, n_elites=1, clip_sigma=3.0, verbose=1)
+    assert (model.branch_starts, model.clip_sigma) == ("whole_range", 3.0)
+    assert "branch_starts='whole_range'" in capsys.readouterr().out
+    model = ACHGNDyna("MlpPolicy", "pendulum", world_model="dnn", ensemble_size=1, n_elites=1,
+                      branch_starts="whole_range")  # fmt: skip
+    assert model.clip_sigma == math.inf  # drawn starts lie beyond the real data on purpose
+
+
+def test_clip_sigma_inf_keeps_every_finite_prediction_even_where_the_data_did_not_vary():
+    model = make_world_model("dnn", system="pendulum")
+    model.obs_std.zero_()  # a coordinate the real data never moved: inf * 0 must not drop every prediction
+    predictions = th.tensor([[1e6, -1e6, 3.0], [0.0, float("nan"), 0.0], [float("inf"), 0.0, 0.0]])
+    unbounded = ModelEnv(model, lambda o, a, n: th.zeros(len(o)), clip_sigma=math.inf)
+    assert unbounded._in_bounds(predictions).tolist() == [True, False, False]  # non-finite ones are still dropped
+    bounded = ModelEnv(model, lambda o, a, n: th.zeros(len(o)), clip_sigma=1e9)
+    assert bounded._in_bounds(predictions).tolist() == [False, False, False]
 
 
 def test_refits_hold_out_the_newest_windows_and_cut_starts_once(monkeypatch):

@@ -77,19 +77,23 @@ class BranchingMixin:
             )
         return drawn
 
-    def _check_branch_starts(self) -> None:
-        """Refuse ``branch_starts="whole_range"`` where it has no meaning: frames, or an env that is neither one of
-        the seven systems nor a Gymnasium task with a closed-form range (``TaskFunctions.whole_range``) or an
-        observation layout (:func:`sb3_achgn.envs.declare_layout`) that describes its observation."""
-        if self.branch_starts != "whole_range":
-            return
+    def _has_whole_range(self) -> bool:
+        """Whether ``branch_starts="whole_range"`` can draw this agent's observations: state vectors (not frames) of
+        one of the seven systems, of a Gymnasium task with a closed-form range (``TaskFunctions.whole_range``) or of
+        one with an observation layout that describes its observation."""
         layout = find_layout(self._model_setting["env_id"])
         has_range = (
             self._physics_spec is not None
             or (self._task is not None and self._task.whole_range is not None)
             or (layout is not None and layout.spec.obs_dim == self._model_setting["obs_dim"])
         )
-        if has_range and not self.pixel_model:
+        return has_range and not self.pixel_model
+
+    def _check_branch_starts(self) -> None:
+        """Refuse ``branch_starts="whole_range"`` where it has no meaning: frames, or an env that is neither one of
+        the seven systems nor a Gymnasium task with a closed-form range (``TaskFunctions.whole_range``) or an
+        observation layout (:func:`sb3_achgn.envs.declare_layout`) that describes its observation."""
+        if self.branch_starts != "whole_range" or self._has_whole_range():
             return
         env_id = self._model_setting["env_id"] or "this env"
         where = "frame stacks" if self.pixel_model else f"{env_id}, which has no whole-range draw"

@@ -10,6 +10,7 @@ offers no closed form.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -83,7 +84,7 @@ class ModelEnv:
     :param reward_fn: ``(obs, action, next_obs) -> reward`` on batches, with the policy's actions.
     :param termination_fn: ``(obs, action, next_obs) -> terminated``; None: imagined branches never terminate.
     :param clip_sigma: predictions further than this many standard deviations (the model's normalization) from the
-        mean of the real observations are rejected; nothing is clipped.
+        mean of the real observations are rejected; nothing is clipped. ``math.inf``: only non-finite ones are.
     :param generator: the CPU generator that chooses the elites (for reproducible imagination).
     """
 
@@ -114,9 +115,12 @@ class ModelEnv:
         return model.decode(model.step(latent, actions)) + offset, None
 
     def _in_bounds(self, next_observations: th.Tensor) -> th.Tensor:
+        finite = th.isfinite(next_observations).all(-1)
+        if math.isinf(self.clip_sigma):
+            return finite
         mean, std = self.world_model.obs_mean, self.world_model.obs_std
         distance = (next_observations - mean).abs() <= self.clip_sigma * std  # (B, obs_dim)
-        return th.isfinite(next_observations).all(-1) & distance.all(-1)
+        return finite & distance.all(-1)
 
     @th.no_grad()
     def rollout(

@@ -179,17 +179,21 @@ def check_dyna_keywords(agent: Any) -> None:
     )  # fmt: skip
     if not (is_number(agent.real_ratio) and 0.0 <= agent.real_ratio <= 1.0):
         raise ValueError(f"real_ratio must be in [0, 1], got {agent.real_ratio}")
-    if not (is_number(agent.clip_sigma) and agent.clip_sigma > 0 and math.isfinite(agent.clip_sigma)):
-        raise ValueError(f"clip_sigma must be a positive number of standard deviations, got {agent.clip_sigma!r}")
+    clip = agent.clip_sigma
+    if clip is not None and not (is_number(clip) and clip > 0 and not math.isnan(clip)):
+        raise ValueError(
+            f"clip_sigma must be a positive number of standard deviations (math.inf: no distance check; None: the "
+            f"default for the branch starts), got {clip!r}"
+        )
     if agent.max_disagreement is not None and not (is_number(agent.max_disagreement) and agent.max_disagreement > 0):
         raise ValueError(f"max_disagreement must be positive (or None: never stop), got {agent.max_disagreement}")
     check_horizon_schedule(agent.rollout_horizon)
     starts = agent.branch_starts
-    if not (callable(starts) or (isinstance(starts, str) and starts in BRANCH_STARTS)):
+    if not (starts is None or callable(starts) or (isinstance(starts, str) and starts in BRANCH_STARTS)):
         raise ValueError(
             f"branch_starts must be 'replay', 'whole_range' (the seven systems, {', '.join(WHOLE_RANGE_TASKS)}, "
-            "tasks with an observation layout) or a "
-            f"function (n, rng) -> (n, *obs_shape) raw observations, got {starts!r}"
+            "tasks with an observation layout), a function (n, rng) -> (n, *obs_shape) raw observations or None "
+            f"(chosen for the world model), got {starts!r}"
         )
     fraction = agent.branch_starts_fraction
     if not (is_number(fraction) and 0.0 < fraction <= 1.0):

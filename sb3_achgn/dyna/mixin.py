@@ -6,6 +6,7 @@ sb3-contrib's CrossQ and TQC (``ACHGNDynaCrossQ``, ``ACHGNDynaTQC``), each a cla
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -16,6 +17,10 @@ from sb3_achgn.dyna.imagination import MixedSampler, ModelEnv
 from sb3_achgn.dyna.keywords import BranchStarts, HorizonSchedule, check_dyna_keywords, largest_horizon
 from sb3_achgn.dyna.model_based import WorldModelMixin
 from sb3_achgn.dyna.pixels import PixelModelEnv
+
+REPLAY_CLIP_SIGMA = 10.0
+"""``clip_sigma`` for branches from replay states when none is given (MBPO keeps every prediction; this drops only
+the ones that left the real data by far, a diverged member's)."""
 
 
 class DynaMixin(BranchingMixin, WorldModelMixin):
@@ -65,7 +70,9 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         :meth:`WorldModelEnsemble.disagreement`); None: never (MBPO).
     :param imagined_buffer_steps: environment steps of imagined data retained (MBPO: one epoch, 1000).
     :param real_ratio: fraction of real transitions in each of the agent's batches.
-    :param clip_sigma: imagined observations further than this many standard deviations of the real ones are dropped.
+    :param clip_sigma: imagined observations further than this many standard deviations of the real ones are dropped
+        (``math.inf``: no such check). None (the default): 10 with replay starts; none with drawn starts, which lie
+        beyond the real data on purpose.
     :param branch_starts: where branches start: ``"replay"``, real states of the replay buffer (MBPO);
         ``"whole_range"``, a ``branch_starts_fraction`` of them at states drawn over the whole reachable range of
         one of the seven systems (every angle on the circle, velocities over the system's typical range:
@@ -76,7 +83,9 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         at replay states; or a function
         ``(n, rng) -> (n, *obs_shape)`` of raw observations (``rng`` a numpy Generator), used the same way. States
         the agent has not visited yet then get imagined transitions and rewards (docs/dyna.md, "Branches from
-        states not visited"); raise ``clip_sigma`` with them, since it drops predictions far from the real data.
+        states not visited"). None (the default): ``"whole_range"`` where the world model reads the task's coordinates
+        (``lnn``, ``achgn_coords``, ``achgn_mech``: built from a :class:`~sb3_achgn.envs.systems.PhysicsSpec`) and the
+        task has a whole-range draw, ``"replay"`` elsewhere (docs/dyna.md, "Defaults").
     :param branch_starts_fraction: the share of branches that start at ``branch_starts``' states (not ``"replay"``).
     :param kwargs: the world-model keywords, then the base agent's (SAC's, CrossQ's, TQC's), unchanged.
     """
@@ -92,8 +101,8 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         max_disagreement: float | None = None,
         imagined_buffer_steps: int = 1000,
         real_ratio: float = 0.5,
-        clip_sigma: float = 10.0,
-        branch_starts: BranchStarts = "replay",
+        clip_sigma: float | None = None,
+        branch_starts: BranchStarts | None = None,
         branch_starts_fraction: float = 0.5,
         **kwargs: Any,
     ) -> None:
@@ -101,6 +110,7 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         self.rollout_freq, self.branches_per_step = rollout_freq, branches_per_step
         self.rollout_horizon, self.max_disagreement = rollout_horizon, max_disagreement
         self.imagined_buffer_steps, self.real_ratio, self.clip_sigma = imagined_buffer_steps, real_ratio, clip_sigma
+        # branch_starts, clip_sigma None: chosen in _setup_model, once the world model is known (`load` restores them)
         check_dyna_keywords(self)
         self._last_rollout = 0
         self.nonfinite_rewards = 0
@@ -116,6 +126,7 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
 
     def _setup_model(self) -> None:
         super()._setup_model()  # the agent's, then the world model's (WorldModelMixin)
+        self._choose_imagination_defaults()
         self._check_branch_starts()
         max_horizon = largest_horizon(self.rollout_horizon)
         self.imagined_buffer = ReplayBuffer(
@@ -126,6 +137,21 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         self.model_env = model_env(
             self.world_model, self._imagined_reward, self._imagined_done, self.clip_sigma, self._elite_generator
         )
+
+    def _choose_imagination_defaults(self) -> None:
+        """``branch_starts`` and ``clip_sigma`` left None: whole-range starts, unclipped, for a world model that reads
+        the task's coordinates on a task with a whole-range draw; replay starts clipped at 10 standard deviations
+        elsewhere (docs/dyna.md, "Defaults"). Said once in the log (``verbose``) when whole-range starts are chosen."""
+        if self.branch_starts is None:
+            drawn = self._reads_coordinates() and self._has_whole_range()
+            self.branch_starts = "whole_range" if drawn else "replay"
+            if drawn and self.verbose:
+                print(
+                    f"{type(self).__name__}: {self.world_model_name} reads the task's coordinates, so half the "
+                    "branches start over the task's whole range (branch_starts='whole_range'; docs/dyna.md)"
+                )
+        if self.clip_sigma is None:
+            self.clip_sigma = REPLAY_CLIP_SIGMA if self.branch_starts == "replay" else math.inf
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Refit the world model when due, refresh the imagined buffer when due, then the base agent's own update."""

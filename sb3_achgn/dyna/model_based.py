@@ -231,6 +231,16 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
             self.world_model_name, self.ensemble_size, self.n_elites, seed=self.seed, **where, **kwargs
         )
 
+    def _reads_coordinates(self) -> bool:
+        """Whether the world model is one that reads the task's coordinates (``cls.needs_spec``: the LNN,
+        ``achgn_coords``, ``achgn_mech``), rather than learning from the observation alone."""
+        if self.pixel_model:
+            return False
+        if self.world_model_class is not None:
+            return self.world_model_class.needs_spec(self.world_model_kwargs)
+        cls, preset = world_model_class(self.world_model_name)
+        return cls.needs_spec({**preset, **self.world_model_kwargs})
+
     def _world_model_spec(self, spec: PhysicsSpec | None) -> PhysicsSpec | None:
         """The spec the world model is built with: the system's; on a Gymnasium task, its coordinates
         (``TaskFunctions.coordinates``, e.g. Pendulum-v1's) for a model that needs a spec (the LNN, ``achgn_mech``),

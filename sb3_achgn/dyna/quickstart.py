@@ -112,12 +112,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="a world-model registry name (default: AC-HGN in its best form for the task, as ACHGNDyna chooses)",
     )  # fmt: skip
     parser.add_argument(
-        "--branch-starts", choices=("replay", "whole_range"), default="replay",
-        help="where imagined branches start: replay states, or half of them over the task's whole range",
+        "--branch-starts", choices=("replay", "whole_range"), default=None,
+        help="where imagined branches start: replay states, or half of them over the task's whole range (default: "
+        "as ACHGNDyna chooses: the whole range for a world model that reads the task's coordinates)",
     )  # fmt: skip
     parser.add_argument(
         "--clip-sigma", type=float, default=None,
-        help="drop imagined observations beyond this many standard deviations of the real ones (default: 10)",
+        help="drop imagined observations beyond this many standard deviations of the real ones (default: 10 with "
+        "replay starts, none with whole-range starts)",
     )  # fmt: skip
     parser.add_argument("--eval-freq", type=int, default=250, help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=5)
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "files": {"model": output / "model.zip", "learning_curve": curve, "evaluations": output / "evaluations.npz"},
     }
     scale = SCALES.get(env_id, "returns in [0, 1000]" if env_id.startswith("sb3_achgn/") else "")
-    where = f"{model.world_model_name}, {args.branch_starts} branches"
+    where = f"{model.world_model_name}, {model.branch_starts} branches"
     print(f"ACHGNDyna ({where}) on {env_id}, {model.num_timesteps} steps, seed {args.seed} ({scale}):")
     print(f"  mean evaluation return {result['eval_mean']:.1f} ± {result['eval_std']:.1f} over {args.eval_episodes} "
           f"episodes; random policy {result['random_mean']:.1f}")  # fmt: skip
