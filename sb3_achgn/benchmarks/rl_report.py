@@ -149,13 +149,13 @@ def plot_learning_curves(runs: list[Run], thresholds: dict[str, float], path: Pa
             axis.fill_between(steps, stats[:, 0] - stats[:, 1], stats[:, 0] + stats[:, 1], alpha=0.2)
         if system in thresholds:
             axis.axhline(thresholds[system], color="gray", ls="--", lw=1, label="threshold")
-        axis.set_title(system)
+        axis.set_title(f"{system} (mean, 95% Student-t band)", fontsize=10)
         axis.set_xlabel("environment steps")
-        axis.set_ylabel("evaluation return (mean, 95% Student-t band)")
-        axis.legend(fontsize=7, loc="best")
+        axis.set_ylabel("evaluation return")
+        axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2))  # below: long labels cover no curve
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
+    figure.savefig(path, dpi=100, bbox_inches="tight")
     return path
 
 
@@ -178,10 +178,10 @@ def plot_performance_profile(frame: pd.DataFrame, systems: list[str], path: Path
     axis.set_xlabel("normalized score τ (1: the system's best final return)")
     axis.set_ylabel("fraction of runs with score > τ")
     axis.set_title(f"Performance profile over {', '.join(systems)} (95% stratified bootstrap)", fontsize=9)
-    axis.legend(fontsize=7, loc="best")
+    axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18))
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
+    figure.savefig(path, dpi=100, bbox_inches="tight")
     return path
 
 
