@@ -13,7 +13,7 @@ g_L = w_out;  g_{l-1} = W_l^T (g_l * act'(z_l));  dH/dx = g_0.
 from __future__ import annotations
 
 from collections.abc import Callable
-from itertools import pairwise
+from itertools import islice, pairwise
 
 import torch as th
 from torch import nn
@@ -91,7 +91,7 @@ class HamiltonianMLP(nn.Module):
     def _pre_activations(self, x: th.Tensor) -> list[th.Tensor]:
         """z_l of every hidden layer, each ``(..., width_l)``."""
         pre_activations = [self.hidden[0](x)]
-        for layer in self.hidden[1:]:
+        for layer in islice(self.hidden, 1, None):  # a ModuleList's slice builds a new ModuleList per call
             pre_activations.append(layer(self._act(pre_activations[-1])))
         return pre_activations
 
@@ -158,7 +158,7 @@ class MechanicalHamiltonian(nn.Module):
     def _factor_pre_activations(self, configuration: th.Tensor) -> list[th.Tensor]:
         """z_l of the factor network's hidden layers, each ``(..., width_l)``."""
         pre_activations = [self.factor_hidden[0](configuration)]
-        for layer in self.factor_hidden[1:]:
+        for layer in islice(self.factor_hidden, 1, None):
             pre_activations.append(layer(self._act(pre_activations[-1])))
         return pre_activations
 
