@@ -92,10 +92,26 @@ def test_without_coordinates_the_default_falls_back_to_the_latent_ac_hgn_and_say
     assert agent.world_model_name == "achgn" and agent.world_model.members.latent_dim == 4
 
 
-def test_on_a_system_with_a_cart_the_default_is_the_mechanical_ac_hgn(capsys):
+def test_on_a_system_with_a_cart_the_default_is_ac_hgn_in_coordinates_with_a_higher_floor(tmp_path, capsys):
     agent = ACHGNDyna("MlpPolicy", "cartpole", verbose=1, **SMALL_AGENT)
+    assert (agent.world_model_name, agent.world_model_kwargs) == ("achgn_coords", {"metric_floor": 0.01})
+    assert agent.world_model.members.hamiltonian_net.metric_floor == 0.01
+    assert "world model 'achgn_coords': AC-HGN in the task's coordinates, with {'metric_floor': 0.01} (a cart)" in (
+        capsys.readouterr().out
+    )
+    agent.save(tmp_path / "agent")
+    assert ACHGNDyna.load(tmp_path / "agent").world_model.members.hamiltonian_net.metric_floor == 0.01
+    mine = ACHGNDyna("MlpPolicy", "cartpole", world_model_kwargs={"metric_floor": 0.1}, **SMALL_AGENT)
+    assert mine.world_model.members.hamiltonian_net.metric_floor == 0.1  # the caller's keyword over the default's
+    no_cart = ACHGNDyna("MlpPolicy", "pendulum", **SMALL_AGENT)
+    assert no_cart.world_model.members.hamiltonian_net.metric_floor == 1e-3 and no_cart.world_model_kwargs == {}
+
+
+def test_on_a_mujoco_task_with_a_layout_the_default_is_the_mechanical_ac_hgn(capsys):
+    agent = ACHGNDyna("MlpPolicy", "InvertedPendulum-v5", verbose=1, **SMALL_AGENT)
     assert agent.world_model_name == "achgn_mech" and agent.world_model.members.integrator == "midpoint"
-    assert "world model 'achgn_mech': the mechanical AC-HGN (a cart" in capsys.readouterr().out
+    assert agent.world_model_kwargs == {}
+    assert "world model 'achgn_mech': the mechanical AC-HGN (a MuJoCo task's layout" in capsys.readouterr().out
 
 
 def dreamer_keywords() -> dict:
@@ -108,6 +124,6 @@ def test_the_dreamers_default_is_chosen_as_the_dynas(tmp_path):
     assert agent.world_model_name == "achgn_coords" and agent.world_model.name == "achgn_coords"
     agent.save(tmp_path / "dreamer")
     assert ACHGNDreamer.load(tmp_path / "dreamer").world_model_name == "achgn_coords"
-    assert ACHGNDreamer("MlpPolicy", "cartpole", **dreamer_keywords()).world_model_name == "achgn_mech"
+    assert ACHGNDreamer("MlpPolicy", "cartpole", **dreamer_keywords()).world_model_kwargs == {"metric_floor": 0.01}
     with pytest.warns(UserWarning, match="the task has no coordinates"):
         assert ACHGNDreamer("MlpPolicy", "Swimmer-v5", **dreamer_keywords()).world_model_name == "achgn"

@@ -165,7 +165,8 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         :class:`WorldModel` subclass; with ``ensemble_size`` > 1, each imagined trajectory follows a random elite.
         None (the default): the best measured AC-HGN form for the task, as for the Dyna agents
         (:func:`~sb3_achgn.world_models.registry.default_world_model`: ``achgn_coords`` where the task has
-        coordinates and no cart, ``achgn_mech`` with a cart, else ``achgn`` with a warning).
+        coordinates, with ``metric_floor=0.01`` on a cart, ``achgn_mech`` on a MuJoCo task with an observation
+        layout, else ``achgn`` with a warning).
     :param model_learning_starts: environment steps before the first refit (None: ``learning_starts``).
     :param model_min_window: where no window of ``model_window`` steps could be cut for ``model_train_freq`` steps
         (a task whose early episodes are shorter, as random InvertedPendulum-v5 episodes of about 5 steps), a refit

@@ -297,7 +297,8 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
             coordinates = spec if spec is not None else coordinates_of(setting["env_id"])
             if coordinates is not None and coordinates.obs_dim != setting["obs_dim"]:
                 coordinates = None  # another layout than the env's: the models without coordinates (refused if named)
-            self.world_model_name, why = default_world_model(coordinates, self.world_model_kwargs)
+            self.world_model_name, defaults, why = default_world_model(coordinates, self.world_model_kwargs)
+            self.world_model_kwargs = {**defaults, **self.world_model_kwargs}  # saved: `load` rebuilds the same
             self._world_model_default = False
             if self.world_model_name == DEFAULT_WITHOUT_COORDINATES:
                 warnings.warn(f"{type(self).__name__}: {why}", stacklevel=2)

@@ -86,42 +86,52 @@ def check_layout_size(spec: PhysicsSpec | None, obs_dim: int) -> None:
         )
 
 
-DEFAULT_WITH_COORDINATES, DEFAULT_WITH_A_CART, DEFAULT_WITHOUT_COORDINATES = "achgn_coords", "achgn_mech", "achgn"
+DEFAULT_WITH_COORDINATES, DEFAULT_WITH_A_LAYOUT, DEFAULT_WITHOUT_COORDINATES = "achgn_coords", "achgn_mech", "achgn"
 """What the agents build when no world model is named: AC-HGN in its best measured form for the task
-(docs/world_models.md, "AC-HGN in the task's coordinates"). On the systems with a cart (a slide) ``achgn_coords``'s
-learned inverse mass matrix reached its floor in training (non-finite steps on cartpole and cart2pole, a diverged
-cart3pole on whole-range data), so there the mechanical AC-HGN, finite on all seven systems, is the default. On a
-MuJoCo task with a declared observation layout it is the default too: there ``achgn_coords`` diverged from its first
-steps on Reacher-v5 (its initial M(q) near-singular under 200 N m torques) and had non-finite steps on
-InvertedDoublePendulum-v5; ``achgn_mech`` trained on both, and on InvertedPendulum-v5 had one non-finite step and
-test rollouts that overflowed on whole-range data, whose steps are nearly all against a joint limit
-(docs/results/supervised-tasks-whole-range)."""
+(docs/world_models.md, "AC-HGN in the task's coordinates"; docs/dyna.md, "The default world model"). Where the task
+has coordinates, ``achgn_coords``; with a cart (a slide) with :data:`CART_KEYWORDS`. On a MuJoCo task with a declared
+observation layout the mechanical AC-HGN: there ``achgn_coords`` at its own floor diverged from its first steps on
+Reacher-v5 (its initial M(q) near-singular under 200 N m torques) and had non-finite steps on
+InvertedDoublePendulum-v5, while ``achgn_mech`` trained on both (docs/results/supervised-tasks-whole-range); neither
+was measured inside an agent there."""
+
+CART_KEYWORDS: dict[str, Any] = {"metric_floor": 0.01}
+"""``achgn_coords``' keywords where the task has a cart: M(q)^-1 at least 0.01 I (M(q) at most 100 I). At its own
+floor of 1e-3 its inverse mass matrix reached the floor on the cart systems' whole-range data (non-finite steps on
+cartpole and cart2pole, cart3pole diverged); at 0.01 all three trained. Inside ACHGNDyna on the cartpole it ended
+above the mechanical AC-HGN on every seed, whose refits diverged (docs/results/rl-cartpole-default)."""
 
 
-def default_world_model(spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | None = None) -> tuple[str, str]:
+def default_world_model(
+    spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | None = None
+) -> tuple[str, dict[str, Any], str]:
     """The registry name an agent builds with ``world_model=None`` for a task with coordinates ``spec`` (None: none),
-    and why (a line for the log).
+    the keywords it adds under the caller's ``kwargs``, and why (a line for the log).
 
-    ``achgn_coords`` where the task has coordinates and no cart, ``achgn_mech`` where it has a cart or a declared
-    observation layout (``spec.layout``: a Gymnasium MuJoCo task's), provided every keyword in ``kwargs`` is the
-    chosen model's own; else ``achgn``, the AC-HGN that learns its phase space.
+    ``achgn_coords`` where the task has coordinates (with :data:`CART_KEYWORDS` where it has a cart), ``achgn_mech``
+    where it has a declared observation layout (``spec.layout``: a Gymnasium MuJoCo task's), provided every keyword
+    in ``kwargs`` is the chosen model's own; else ``achgn``, the AC-HGN that learns its phase space.
     """
     if spec is not None:
-        mechanical = spec.has_cart or bool(spec.layout)
-        name = DEFAULT_WITH_A_CART if mechanical else DEFAULT_WITH_COORDINATES
+        name = DEFAULT_WITH_A_LAYOUT if spec.layout else DEFAULT_WITH_COORDINATES
+        defaults = dict(CART_KEYWORDS) if name == DEFAULT_WITH_COORDINATES and spec.has_cart else {}
         cls, _ = world_model_class(name)
         own = set(inspect.signature(cls.__init__).parameters)
         foreign = sorted(set(kwargs or {}) - own)
         if not foreign:
-            why = "a cart" if spec.has_cart else "a MuJoCo task's layout"
-            form = (
-                f"the mechanical AC-HGN ({why}: docs/world_models.md)"
-                if mechanical
-                else ("AC-HGN in the task's coordinates")
-            )
-            return name, (
-                f"world model {name!r}: {form}, the best measured AC-HGN form where a task has coordinates; "
-                f"world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead"
+            if spec.layout:
+                form = "the mechanical AC-HGN (a MuJoCo task's layout: docs/world_models.md)"
+            elif defaults:
+                form = f"AC-HGN in the task's coordinates, with {defaults} (a cart)"
+            else:
+                form = "AC-HGN in the task's coordinates"
+            return (
+                name,
+                defaults,
+                (
+                    f"world model {name!r}: {form}, the best measured AC-HGN form where a task has coordinates; "
+                    f"world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead"
+                ),
             )
         reason = f"world_model_kwargs {foreign} are not {name!r}'s"
     else:
@@ -129,9 +139,13 @@ def default_world_model(spec: PhysicsSpec | None, kwargs: Mapping[str, Any] | No
             f"the task has no coordinates (a PhysicsSpec: the seven systems, {tasks_with_coordinates()}; declare "
             "a MuJoCo env's with sb3_achgn.envs.declare_layout)"
         )
-    return DEFAULT_WITHOUT_COORDINATES, (
-        f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the forms "
-        "that read the task's coordinates do not apply"
+    return (
+        DEFAULT_WITHOUT_COORDINATES,
+        {},
+        (
+            f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the forms "
+            "that read the task's coordinates do not apply"
+        ),
     )
 
 
