@@ -99,7 +99,7 @@ CART_KEYWORDS: dict[str, Any] = {"metric_floor": 0.01}
 """``achgn_coords``' keywords where the task has a cart: M(q)^-1 at least 0.01 I (M(q) at most 100 I). At its own
 floor of 1e-3 its inverse mass matrix reached the floor on the cart systems' whole-range data (non-finite steps on
 cartpole and cart2pole, cart3pole diverged); at 0.01 all three trained. Inside ACHGNDyna on the cartpole it ended
-above the mechanical AC-HGN on every seed, whose refits diverged (docs/results/rl-cartpole-default)."""
+above the mechanical AC-HGN on every seed of three, whose refits diverged on one (docs/results/rl-cartpole-default)."""
 
 
 def default_world_model(
