@@ -24,6 +24,10 @@ from torch import nn
 from sb3_achgn.world_models import WorldModel, WorldModelEnsemble
 from sb3_achgn.world_models.networks import mlp
 
+REPLAY_CLIP_SIGMA = 10.0
+"""``clip_sigma`` for branches from replay states when none is given (MBPO keeps every prediction; this drops only
+the ones that left the real data by far, a diverged member's)."""
+
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 """``(obs (B, o), action (B, a), next_obs (B, o)) -> (B,)``: a reward, or a termination (bool or 0/1)."""
 Policy = Callable[[th.Tensor], th.Tensor]
@@ -93,7 +97,7 @@ class ModelEnv:
         world_model: WorldModel,
         reward_fn: TransitionFn,
         termination_fn: TransitionFn | None = None,
-        clip_sigma: float = 10.0,
+        clip_sigma: float = REPLAY_CLIP_SIGMA,
         generator: th.Generator | None = None,
     ) -> None:
         if clip_sigma <= 0:

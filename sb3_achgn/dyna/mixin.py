@@ -13,14 +13,10 @@ import gymnasium as gym
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_achgn.dyna.branching import BranchingMixin
-from sb3_achgn.dyna.imagination import MixedSampler, ModelEnv
+from sb3_achgn.dyna.imagination import REPLAY_CLIP_SIGMA, MixedSampler, ModelEnv
 from sb3_achgn.dyna.keywords import BranchStarts, HorizonSchedule, check_dyna_keywords, largest_horizon
 from sb3_achgn.dyna.model_based import WorldModelMixin
 from sb3_achgn.dyna.pixels import PixelModelEnv
-
-REPLAY_CLIP_SIGMA = 10.0
-"""``clip_sigma`` for branches from replay states when none is given (MBPO keeps every prediction; this drops only
-the ones that left the real data by far, a diverged member's)."""
 
 
 class DynaMixin(BranchingMixin, WorldModelMixin):
@@ -85,7 +81,7 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
         the agent has not visited yet then get imagined transitions and rewards (docs/dyna.md, "Branches from
         states not visited"). None (the default): ``"whole_range"`` where the world model reads the task's coordinates
         (``lnn``, ``achgn_coords``, ``achgn_mech``: built from a :class:`~sb3_achgn.envs.systems.PhysicsSpec`) and the
-        task has a whole-range draw, ``"replay"`` elsewhere (docs/dyna.md, "Defaults").
+        task has a whole-range draw, ``"replay"`` elsewhere (docs/dyna.md, "Where branches start by default").
     :param branch_starts_fraction: the share of branches that start at ``branch_starts``' states (not ``"replay"``).
     :param kwargs: the world-model keywords, then the base agent's (SAC's, CrossQ's, TQC's), unchanged.
     """
@@ -141,7 +137,8 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
     def _choose_imagination_defaults(self) -> None:
         """``branch_starts`` and ``clip_sigma`` left None: whole-range starts, unclipped, for a world model that reads
         the task's coordinates on a task with a whole-range draw; replay starts clipped at 10 standard deviations
-        elsewhere (docs/dyna.md, "Defaults"). Said once in the log (``verbose``) when whole-range starts are chosen."""
+        elsewhere (docs/dyna.md, "Where branches start by default"). Printed with ``verbose`` when whole-range
+        starts are chosen."""
         if self.branch_starts is None:
             drawn = self._reads_coordinates() and self._has_whole_range()
             self.branch_starts = "whole_range" if drawn else "replay"

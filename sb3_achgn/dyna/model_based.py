@@ -231,15 +231,20 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
             self.world_model_name, self.ensemble_size, self.n_elites, seed=self.seed, **where, **kwargs
         )
 
+    def _world_model_recipe(self) -> tuple[type[WorldModel], dict[str, Any]]:
+        """The world model's class and its hyperparameters (the registry preset under ``world_model_kwargs``)."""
+        if self.world_model_class is not None:
+            return self.world_model_class, dict(self.world_model_kwargs)
+        cls, preset = world_model_class(self.world_model_name)
+        return cls, {**preset, **self.world_model_kwargs}
+
     def _reads_coordinates(self) -> bool:
         """Whether the world model is one that reads the task's coordinates (``cls.needs_spec``: the LNN,
         ``achgn_coords``, ``achgn_mech``), rather than learning from the observation alone."""
         if self.pixel_model:
             return False
-        if self.world_model_class is not None:
-            return self.world_model_class.needs_spec(self.world_model_kwargs)
-        cls, preset = world_model_class(self.world_model_name)
-        return cls.needs_spec({**preset, **self.world_model_kwargs})
+        cls, params = self._world_model_recipe()
+        return cls.needs_spec(params)
 
     def _world_model_spec(self, spec: PhysicsSpec | None) -> PhysicsSpec | None:
         """The spec the world model is built with: the system's; on a Gymnasium task, its coordinates
@@ -247,11 +252,7 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         else None. A model that needs one where the env gives none is refused with this agent's fix."""
         if spec is not None or self.pixel_model:  # a system, or frames (the pixel models take the system's spec)
             return spec
-        if self.world_model_class is not None:
-            cls, preset = self.world_model_class, {}
-        else:
-            cls, preset = world_model_class(self.world_model_name)
-        params = {**preset, **self.world_model_kwargs}
+        cls, params = self._world_model_recipe()
         found = task_coordinates(cls, self._model_setting["env_id"], params)
         check_layout_size(found, self._model_setting["obs_dim"])
         if found is None and cls.needs_spec(params):

@@ -144,11 +144,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         eval_env, n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(output), verbose=0,
         callback_on_new_best=stop,
     )  # fmt: skip
-    clip = {} if args.clip_sigma is None else {"clip_sigma": args.clip_sigma}
     model = ACHGNDyna(
         "MlpPolicy", env, world_model=args.world_model, learning_starts=args.learning_starts,
-        model_learning_starts=args.learning_starts, branch_starts=args.branch_starts, seed=args.seed,
-        device=args.device, **clip,
+        model_learning_starts=args.learning_starts, branch_starts=args.branch_starts, clip_sigma=args.clip_sigma,
+        seed=args.seed, device=args.device,
     )  # fmt: skip
     model.learn(args.timesteps, callback=callback, progress_bar=show_progress() and not args.no_progress)
     model.save(output / "model")

@@ -125,28 +125,22 @@ def default_world_model(
                 form = f"AC-HGN in the task's coordinates, with {defaults} (a cart)"
             else:
                 form = "AC-HGN in the task's coordinates"
-            return (
-                name,
-                defaults,
-                (
-                    f"world model {name!r}: {form}, the best measured AC-HGN form where a task has coordinates; "
-                    f"world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead"
-                ),
+            why = (
+                f"world model {name!r}: {form}, the best measured AC-HGN form where a task has coordinates; "
+                f"world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead"
             )
+            return name, defaults, why
         reason = f"world_model_kwargs {foreign} are not {name!r}'s"
     else:
         reason = (
             f"the task has no coordinates (a PhysicsSpec: the seven systems, {tasks_with_coordinates()}; declare "
             "a MuJoCo env's with sb3_achgn.envs.declare_layout)"
         )
-    return (
-        DEFAULT_WITHOUT_COORDINATES,
-        {},
-        (
-            f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the forms "
-            "that read the task's coordinates do not apply"
-        ),
+    why = (
+        f"world model {DEFAULT_WITHOUT_COORDINATES!r}, AC-HGN with a learned phase space: {reason}, so the forms "
+        "that read the task's coordinates do not apply"
     )
+    return DEFAULT_WITHOUT_COORDINATES, {}, why
 
 
 def _spec_of(system: str | PhysicsSpec) -> PhysicsSpec:
