@@ -11,7 +11,10 @@ from sb3_achgn.dyna import TrueDynamicsModelEnv, true_dynamics
 from sb3_achgn.envs.systems import SYSTEMS
 
 
-@pytest.mark.parametrize("env_id", ["Pendulum-v1", *(spec.env_id for spec in SYSTEMS.values())])
+LAYOUT_TASKS = ["InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Reacher-v5"]
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", *(spec.env_id for spec in SYSTEMS.values()), *LAYOUT_TASKS])
 def test_true_dynamics_equal_the_environments_own_step(env_id):
     env = gym.make(env_id)
     env.action_space.seed(0)
@@ -19,16 +22,16 @@ def test_true_dynamics_equal_the_environments_own_step(env_id):
     observations, actions, next_observations = [], [], []
     for _ in range(200):
         action = env.action_space.sample()
-        next_obs, *_ = env.step(action)
+        next_obs, _, terminated, truncated, _ = env.step(action)
         observations.append(obs), actions.append(action), next_observations.append(next_obs)
-        obs = next_obs
+        obs = env.reset()[0] if terminated or truncated else next_obs  # the inverted pendulums fall in a few steps
     predicted = true_dynamics(env_id)(np.array(observations, np.float64), np.array(actions, np.float64))
     tolerance = 1e-6 if env_id == "Pendulum-v1" else 1e-12  # Pendulum-v1 observes float32
     np.testing.assert_allclose(predicted, np.array(next_observations), rtol=0, atol=tolerance)
 
 
 def test_unknown_dynamics_are_refused_with_the_known_ones():
-    with pytest.raises(ValueError, match=r"no exact dynamics for 'Hopper-v5'.*knows Pendulum-v1, pendulum, reacher"):
+    with pytest.raises(ValueError, match=r"no exact dynamics for 'Hopper-v5'.*knows Pendulum-v1, pendulum, reacher.*Reacher-v5"):
         true_dynamics("Hopper-v5")
 
 

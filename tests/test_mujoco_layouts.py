@@ -9,7 +9,7 @@ from gymnasium.envs.mujoco import MujocoEnv
 
 from sb3_achgn.data import generate_trajectories
 from sb3_achgn.data.tasks import generate_task_trajectories, sample_task_states
-from sb3_achgn.dyna import ACHGNDyna
+from sb3_achgn.dyna import ACHGNDyna, true_dynamics
 from sb3_achgn.envs import SYSTEMS, ControlSystemEnv, NonSmoothMechanicsError, declare_layout, find_layout
 from sb3_achgn.envs.layouts import coordinate_bounds, whole_range_observations
 from sb3_achgn.envs.mujoco_lagrangian import MujocoLagrangian
@@ -295,6 +295,11 @@ def test_the_agents_find_a_declared_layout_and_draw_whole_range_branches(arm_id)
     assert np.abs(starts[:, 0]).max() <= 2.5  # the elbow within its range
     default = ACHGNDyna("MlpPolicy", arm_id, learning_starts=10)
     assert default.world_model_name == "achgn_mech"  # a MuJoCo task's layout: the mechanical AC-HGN
+
+
+def test_the_exact_step_refuses_a_declared_env_whose_exogenous_joints_it_cannot_place(arm_id):
+    with pytest.raises(ValueError, match=r"exact step of TestArm-v0 cannot set joints \['target_x', 'target_z'\]"):
+        true_dynamics(arm_id)
 
 
 # -- 6. errors -----------------------------------------------------------------------------------------------------

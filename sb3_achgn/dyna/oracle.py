@@ -2,7 +2,8 @@
 
 :class:`TrueDynamicsModelEnv` is :class:`~sb3_achgn.dyna.imagination.ModelEnv` with its prediction replaced by
 the simulator's own step (:func:`true_dynamics`): MuJoCo's ``mujoco.rollout`` for the seven systems, the closed form
-of Gymnasium's ``Pendulum-v1``. A Dyna agent given one (``agent.model_env = TrueDynamicsModelEnv(...)``; the RL
+of Gymnasium's ``Pendulum-v1``, and the env's own MuJoCo step for a Gymnasium MuJoCo task with an observation layout
+(:func:`sb3_achgn.envs.declare_layout`: InvertedPendulum-v5, InvertedDoublePendulum-v5, Reacher-v5). A Dyna agent given one (``agent.model_env = TrueDynamicsModelEnv(...)``; the RL
 benchmark's ``oracle`` algorithm does this) imagines exact transitions from the states it branches from, so its
 learning curve bounds what any world model can add to the same Dyna at the same number of updates per step
 (docs/dyna.md, "An exact model as the bound").
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 import torch as th
@@ -21,6 +23,7 @@ from mujoco import rollout
 from sb3_achgn.data.generate import physics_state_layout
 from sb3_achgn.dyna.imagination import ModelEnv, TransitionFn
 from sb3_achgn.envs.control_env import ControlSystemEnv
+from sb3_achgn.envs.layouts import declared_layouts, find_layout
 from sb3_achgn.envs.registration import resolve_env_id
 from sb3_achgn.envs.systems import SYSTEMS
 
@@ -66,15 +69,67 @@ def system_step(name: str) -> StepFn:
     return step
 
 
+EXOGENOUS_JOINTS: dict[str, dict[str, int]] = {"Reacher-v5": {"target_x": 4, "target_y": 5}}
+"""Joints outside a layout's coordinates that the observation shows, by env id: joint name -> the observation entry
+that holds its position (Reacher-v5's target; its velocity is 0, as the env's ``reset`` sets it). The exact step must
+put them back into the simulator; a learned model only carries them."""
+
+
+def layout_step(env_id: str) -> StepFn:
+    """One step of a Gymnasium MuJoCo task with an observation layout, on batches, through the env's own MuJoCo model.
+
+    Each row's ``(qpos, qvel)`` is set from the observation (the layout's coordinates, and :data:`EXOGENOUS_JOINTS`),
+    then the env's own ``do_simulation(action, frame_skip)`` and ``_get_obs()`` give the next observation, exogenous
+    entries (a fingertip-to-target vector, a constraint force) included. A velocity the env clips in its observation
+    (InvertedDoublePendulum-v5's, at +-10) starts the step clipped.
+
+    :raises ValueError: a model joint that neither the layout nor :data:`EXOGENOUS_JOINTS` places.
+    """
+    layout = find_layout(env_id)
+    if layout is None:
+        raise ValueError(f"{env_id!r} has no observation layout (sb3_achgn.envs.declare_layout)")
+    env = gym.make(env_id).unwrapped
+    model, spec, mechanics = env.model, layout.spec, layout.mechanics
+    exogenous = EXOGENOUS_JOINTS.get(env_id, {})
+    extra_qpos = [(int(model.jnt_qposadr[model.joint(name).id]), index) for name, index in exogenous.items()]
+    placed = set(mechanics.qpos_index) | {address for address, _ in extra_qpos}
+    unplaced = [model.joint(j).name for j in range(model.njnt) if int(model.jnt_qposadr[j]) not in placed]
+    if unplaced:
+        raise ValueError(
+            f"the exact step of {env_id} cannot set joints {unplaced} from an observation: its layout names them in "
+            "no coordinate (an exogenous joint's position would have to be read off the observation)"
+        )
+    qpos_index, dof_index = list(mechanics.qpos_index), list(mechanics.dof_index)
+
+    def step(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        observations = np.asarray(observations, dtype=np.float64)
+        q, q_dot = spec.obs_to_generalized(observations)
+        next_observations = np.empty_like(observations)
+        for row in range(len(observations)):
+            qpos, qvel = np.array(env.init_qpos, dtype=np.float64), np.zeros(model.nv)
+            qpos[qpos_index], qvel[dof_index] = q[row], q_dot[row]
+            for address, index in extra_qpos:
+                qpos[address] = observations[row, index]
+            env.set_state(qpos, qvel)
+            env.do_simulation(np.asarray(actions[row], dtype=np.float64), env.frame_skip)
+            next_observations[row] = env._get_obs()
+        return next_observations
+
+    return step
+
+
 def true_dynamics(env: str) -> StepFn:
-    """The exact step of ``env``: one of the seven systems (short name or id) or ``Pendulum-v1``."""
+    """The exact step of ``env``: one of the seven systems (short name or id), ``Pendulum-v1``, or a Gymnasium MuJoCo
+    task with an observation layout (:func:`layout_step`)."""
     env_id = resolve_env_id(env)
     if env_id == "Pendulum-v1":
         return pendulum_v1_step()
     for spec in SYSTEMS.values():
         if env_id == spec.env_id:
             return system_step(spec.name)
-    known = ", ".join(["Pendulum-v1", *SYSTEMS])
+    if find_layout(env_id) is not None:
+        return layout_step(env_id)
+    known = ", ".join(["Pendulum-v1", *SYSTEMS, *declared_layouts()])
     raise ValueError(f"no exact dynamics for {env!r}: the true-dynamics imagination knows {known}")
 
 
