@@ -10,7 +10,6 @@ from sb3_achgn.benchmarks.rl import RLPreset, run_one, split_algo
 from sb3_achgn.dyna import TrueDynamicsModelEnv, true_dynamics
 from sb3_achgn.envs.systems import SYSTEMS
 
-
 LAYOUT_TASKS = ["InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Reacher-v5"]
 
 
@@ -31,7 +30,8 @@ def test_true_dynamics_equal_the_environments_own_step(env_id):
 
 
 def test_unknown_dynamics_are_refused_with_the_known_ones():
-    with pytest.raises(ValueError, match=r"no exact dynamics for 'Hopper-v5'.*knows Pendulum-v1, pendulum, reacher.*Reacher-v5"):
+    known = r"knows Pendulum-v1, pendulum, reacher.*Reacher-v5"
+    with pytest.raises(ValueError, match=rf"no exact dynamics for 'Hopper-v5'.*{known}"):
         true_dynamics("Hopper-v5")
 
 

@@ -3,7 +3,8 @@
 :class:`TrueDynamicsModelEnv` is :class:`~sb3_achgn.dyna.imagination.ModelEnv` with its prediction replaced by
 the simulator's own step (:func:`true_dynamics`): MuJoCo's ``mujoco.rollout`` for the seven systems, the closed form
 of Gymnasium's ``Pendulum-v1``, and the env's own MuJoCo step for a Gymnasium MuJoCo task with an observation layout
-(:func:`sb3_achgn.envs.declare_layout`: InvertedPendulum-v5, InvertedDoublePendulum-v5, Reacher-v5). A Dyna agent given one (``agent.model_env = TrueDynamicsModelEnv(...)``; the RL
+(:func:`sb3_achgn.envs.declare_layout`: InvertedPendulum-v5, InvertedDoublePendulum-v5, Reacher-v5). A Dyna agent
+given one (``agent.model_env = TrueDynamicsModelEnv(...)``; the RL
 benchmark's ``oracle`` algorithm does this) imagines exact transitions from the states it branches from, so its
 learning curve bounds what any world model can add to the same Dyna at the same number of updates per step
 (docs/dyna.md, "An exact model as the bound").
