@@ -208,7 +208,10 @@ def test_a_diverging_world_model_is_survived(monkeypatch):
     monkeypatch.setattr(model.world_model, "loss", lambda o, a: (th.tensor(float("nan"), requires_grad=True), {}))
     model.world_model_trainer.config.max_consecutive_failures = 3
     before = parameters(model.world_model)
-    model.learn(400)
+    message = "a world-model refit diverged at step 100.*trains without imagination"
+    with pytest.warns(UserWarning, match=message) as seen:
+        model.learn(400)
+    assert sum("refit diverged" in str(w.message) for w in seen) == 1  # four refits diverged; warned once
     assert model.num_timesteps == 400  # SAC kept learning
     # refits at 100, 200, 300 and 400 steps, each given up after 3 non-finite steps; not one attempt per step
     assert model.world_model_failures == 4 and model.world_model_trainer.nonfinite_steps == 12

@@ -38,7 +38,10 @@ def test_a_refit_that_diverges_after_a_good_one_keeps_the_good_model(monkeypatch
     model.world_model_trainer.config.max_consecutive_failures = 3
     monkeypatch.setattr(model.world_model, "loss", lambda o, a: (th.tensor(float("nan"), requires_grad=True), {}))
     model.last_imagination = {}
-    model.learn(200, reset_num_timesteps=False)
+    message = r"diverged at step 400 and kept the state it started from; world_model/"
+    with pytest.warns(UserWarning, match=message) as seen:
+        model.learn(200, reset_num_timesteps=False)
+    assert not any("without imagination" in str(w.message) for w in seen)  # the good model imagines on
     assert model.world_model_failures == 2  # the refits at 400 and 500 steps
     assert model.world_model_trainer.nonfinite_steps == 6  # 3 per refit: the failure count restarts after each
     assert_same_state(state(model.world_model), good)  # not the initial weights: the last good refit's

@@ -152,7 +152,7 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         self._skipping_since: int | None = None  # the step of the first skipped attempt since the last refit
         self.refit_window: int | None = None
         """The window of the latest refit: ``model_window``, or shorter down to ``model_min_window``."""
-        self._warned_skipped_refit = self._warned_short_window = False  # each warning is given once
+        self._warned_skipped_refit = self._warned_short_window = self._warned_diverged_refit = False  # once each
         self._last_model_train: int | None = None  # no refit yet: the first is due at model_learning_starts
         self._seen_termination = False
         self.last_refit: RefitResult | None = None

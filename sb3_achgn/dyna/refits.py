@@ -54,6 +54,7 @@ class RefitMixin:
     _skipping_since: int | None
     _warned_skipped_refit: bool
     _warned_short_window: bool
+    _warned_diverged_refit: bool
 
     def _refit_due(self) -> bool:
         """Whether a refit is due now: past ``model_learning_starts`` and ``model_train_freq`` after the last."""
@@ -93,6 +94,15 @@ class RefitMixin:
             self.logger.record("world_model/diverged", self.world_model_failures)
             if self.verbose:
                 print(f"{type(self).__name__}: world-model refit diverged, keeping the state it started from ({error})")
+            if not getattr(self, "_warned_diverged_refit", False):  # archives from before this warning lack the flag
+                self._warned_diverged_refit = True
+                unused = " no refit has succeeded yet, so the agent trains without imagination;"
+                unused = unused if self.last_refit is None else ""
+                warnings.warn(
+                    f"{type(self).__name__}: a world-model refit diverged at step {self.num_timesteps} and kept the "
+                    f"state it started from;{unused} world_model/diverged counts the refits that diverge ({error})",
+                    stacklevel=2,
+                )
             return True
         self.last_refit = result  # from now on the model is used
         self._train_heads(result.steps)
