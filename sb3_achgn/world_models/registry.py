@@ -92,8 +92,9 @@ DEFAULT_WITH_COORDINATES, DEFAULT_WITH_A_LAYOUT, DEFAULT_WITHOUT_COORDINATES = "
 has coordinates, ``achgn_coords``; with a cart (a slide) with :data:`CART_KEYWORDS`. On a MuJoCo task with a declared
 observation layout the mechanical AC-HGN: there ``achgn_coords`` at its own floor diverged from its first steps on
 Reacher-v5 (its initial M(q) near-singular under 200 N m torques) and had non-finite steps on
-InvertedDoublePendulum-v5, while ``achgn_mech`` trained on both (docs/results/supervised-tasks-whole-range); neither
-was measured inside an agent there."""
+InvertedDoublePendulum-v5, while ``achgn_mech`` trained on both (docs/results/supervised-tasks-whole-range). Inside
+ACHGNDyna (docs/rl.md, "The Gymnasium MuJoCo tasks") it made SAC slower on InvertedDoublePendulum-v5 and was level
+on Reacher-v5, where the exact model was level with SAC too: no form is measured to pay there."""
 
 CART_KEYWORDS: dict[str, Any] = {"metric_floor": 0.01}
 """``achgn_coords``' keywords where the task has a cart: M(q)^-1 at least 0.01 I (M(q) at most 100 I). At its own
