@@ -22,6 +22,7 @@ from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from mujoco import rollout
 
 from sb3_achgn.data.generate import physics_state_layout
+from sb3_achgn.data.tasks import task_layout
 from sb3_achgn.dyna.imagination import ModelEnv, TransitionFn
 from sb3_achgn.envs.control_env import ControlSystemEnv
 from sb3_achgn.envs.layouts import declared_layouts, find_layout
@@ -86,9 +87,7 @@ def layout_step(env_id: str) -> StepFn:
 
     :raises ValueError: a model joint that neither the layout nor :data:`EXOGENOUS_JOINTS` places.
     """
-    layout = find_layout(env_id)
-    if layout is None:
-        raise ValueError(f"{env_id!r} has no observation layout (sb3_achgn.envs.declare_layout)")
+    layout = task_layout(env_id)  # its error names declare_layout
     env = gym.make(env_id).unwrapped
     model, spec, mechanics = env.model, layout.spec, layout.mechanics
     exogenous = EXOGENOUS_JOINTS.get(env_id, {})
