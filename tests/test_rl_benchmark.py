@@ -7,12 +7,15 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from rliable.metrics import aggregate_iqm
 
 from sb3_achgn.benchmarks import rl, rl_metrics
 from sb3_achgn.benchmarks.common import machine_info
+from sb3_achgn.benchmarks.rl_runs import whole_range_model_error
 from sb3_achgn.envs.systems import UnknownEnvironmentError
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
@@ -50,6 +53,23 @@ def test_steps_to_threshold_and_final_return():
 def make_run(algo, seed, evals, episodes, ms=10.0, system="pendulum"):
     evals, episodes = np.asarray(evals, float), np.asarray(episodes, float)
     return rl.Run(system, algo, seed, np.arange(1, len(evals) + 1) * 100, evals, np.arange(len(episodes)), episodes, ms)
+
+
+def test_steps_and_seconds_to_threshold_count_a_miss_at_the_budget():
+    def timed(seed, evals, seconds, total):
+        return replace(make_run("sac", seed, evals, [0]), eval_seconds=np.array(seconds), train_seconds=total)
+
+    hit = timed(0, [-900, -150, -120], [5.0, 9.0, 14.0], 15.0)
+    miss = timed(1, [-900, -700, -400], [4.0, 8.0, 12.0], 13.0)
+    assert rl.seconds_to_threshold(hit, -200.0) == 9.0  # the evaluation at step 200
+    assert rl.seconds_to_threshold(miss, -200.0) == 13.0  # the whole run's training time
+    assert rl.seconds_to_threshold(make_run("sac", 2, [0], [0]), -200.0) is None  # written before runs were timed
+    (row,) = rl.time_to_threshold([hit, miss], {"pendulum": -200.0, "cartpole": 100.0})
+    assert (row["algo"], row["seeds"], row["reached"]) == ("sac", 2, 1)
+    # Steps 200 and 300 (the miss at its last evaluation), seconds 9 and 13: Student-t with 1 degree of freedom.
+    assert row["steps"] == pytest.approx((250.0, 12.7062 * 50.0), rel=1e-4)
+    assert row["seconds"] == pytest.approx((11.0, 12.7062 * 2.0), rel=1e-4)
+    assert rl.time_to_threshold([hit], {}) == []  # no threshold, no row
 
 
 def test_summary_uses_the_best_algorithm_as_reference():
@@ -196,7 +216,13 @@ def test_smoke_benchmark_end_to_end_and_resume(tmp_path, capsys):
     summary = (tmp_path / "summary.md").read_text()
     assert "python -m sb3_achgn.benchmarks.rl --preset smoke" in summary
     # Every table names its interval.
-    assert summary.count("Student-t interval over seeds") == 3 and summary.count("stratified-bootstrap") == 1
+    assert summary.count("Student-t interval over seeds") == 4 and summary.count("stratified-bootstrap") == 1
+    # The wall-clock to the threshold is the CSV's: the first evaluation at or above it, else the whole run's.
+    times = {row["algo"]: row for row in json.loads((tmp_path / "summary.json").read_text())["time_to_threshold"]}
+    for algo, run in runs.items():
+        threshold = rl.THRESHOLDS["pendulum"]
+        assert times[algo]["seconds"][0] == pytest.approx(rl.seconds_to_threshold(run, threshold))
+        assert run.eval_seconds[-1] <= run.train_seconds
 
     # Started again: nothing to run, the finished runs untouched.
     stamps = [path.stat().st_mtime_ns for path in csvs]
@@ -377,7 +403,34 @@ def test_crossq_and_tqc_runs_build_their_agent(algo, dyna, tmp_path):
     assert summary["timesteps"] == 200
     assert (summary["world_model_failures"] == 0) is dyna  # only a Dyna agent has a world model
     assert (summary["world_model_replay_mae"] is not None) is dyna
+    # The one-step error from whole-range states against the exact step: a Dyna's only.
+    whole_range = summary["world_model_whole_range_mae"]
+    assert whole_range is None if not dyna else 0.0 < whole_range < float("inf")
     assert summary["nonfinite_updates"] is None  # only the Dreamer skips non-finite behaviour updates
+
+
+def test_whole_range_error_is_against_pendulums_own_step():
+    from sb3_achgn import ACHGNDyna
+
+    agent = ACHGNDyna("MlpPolicy", "Pendulum-v1", world_model="dnn_residual", ensemble_size=2, n_elites=2, seed=0)
+    last = f"net.{len(agent.world_model.member(0).net) - 1}."  # both members' output layers zeroed: s' = s
+    with th.no_grad():
+        for name, value in agent.world_model.members.named_parameters():
+            if name.startswith(last):
+                value.zero_()
+    error = whole_range_model_error(agent, "Pendulum-v1", seed=3, n=64)
+    # The same draws by hand, each stepped by Gymnasium's PendulumEnv from its state, torques in newtons-metres.
+    rng = np.random.default_rng(3)
+    observations = agent.whole_range_starts(64, rng)
+    actions = rng.uniform(-1.0, 1.0, size=(64, 1)).astype(np.float32)
+    env = gym.make("Pendulum-v1").unwrapped
+    env.reset(seed=0)
+    gaps = []
+    for obs, action in zip(observations.astype(np.float32), actions, strict=True):
+        env.state = np.array([np.arctan2(obs[1], obs[0]), obs[2]], dtype=np.float64)
+        next_obs, *_ = env.step(2.0 * action)
+        gaps.append(np.abs(next_obs - obs))
+    assert error == pytest.approx(float(np.mean(gaps)), rel=1e-5)
 
 
 def test_dreamer_specs_and_runs(tmp_path):

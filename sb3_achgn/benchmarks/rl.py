@@ -53,8 +53,10 @@ from sb3_achgn.benchmarks.rl_metrics import (
     model_effect,
     normalized_score,
     score_matrices,
+    seconds_to_threshold,
     steps_to_threshold,
     summarize,
+    time_to_threshold,
 )
 from sb3_achgn.benchmarks.rl_presets import (
     BASE_AGENTS,
@@ -92,8 +94,8 @@ __all__ = [
     "checkpoint_returns", "convergence_episode", "final_return", "global_normalized_regret", "local_normalized_regret",
     "main", "markdown_checkpoints", "markdown_model_effect", "markdown_summary", "mean_ci", "model_effect",
     "normalized_score", "parse_algo", "plot_learning_curves", "preset_from_args", "read_run", "read_runs",
-    "report", "run_one", "run_path", "score_matrices", "slug", "split_algo", "steps_to_threshold",
-    "summarize", "write_summary_csv",
+    "report", "run_one", "run_path", "score_matrices", "seconds_to_threshold", "slug", "split_algo",
+    "steps_to_threshold", "summarize", "time_to_threshold", "write_summary_csv",
 ]  # fmt: skip
 
 

@@ -82,6 +82,15 @@ def steps_to_threshold(eval_steps: np.ndarray, eval_returns: np.ndarray, thresho
     return int(eval_steps[reached[0]]) if len(reached) else None
 
 
+def seconds_to_threshold(run: Run, threshold: float) -> float | None:
+    """Training wall-clock (evaluations excluded) until the first evaluation at or above ``threshold``: what a user
+    waits for; the whole run's where none reaches it. None for a run written before evaluations were timed."""
+    if run.eval_seconds is None or run.train_seconds is None:
+        return None
+    reached = np.flatnonzero(np.asarray(run.eval_returns) >= threshold)
+    return float(run.eval_seconds[reached[0]]) if len(reached) else run.train_seconds
+
+
 def normalized_score(final: float | np.ndarray, best_return: float) -> float | np.ndarray:
     """``1 - (R* - R) / |R*|``: the regret's normalization applied to a final return ``R``.
 
@@ -148,6 +157,28 @@ def summarize(
             "median_steps_to_threshold": float(np.median(reached)) if len(reached) == len(group) else None,
             "ms_per_step": ms,
             "ms_per_step_vs_sac": ms / float(np.mean([r.ms_per_step for r in sac])) if sac else None,
+        })  # fmt: skip
+    return rows
+
+
+def time_to_threshold(runs: list[Run], thresholds: dict[str, float]) -> list[dict[str, Any]]:
+    """Per (system, algorithm) with a threshold: steps and training seconds to it, mean and 95 % Student-t
+    half-width over seeds, a seed that never reaches it counted at its budget (its last evaluation's step, its
+    whole training time), so that a mean can be compared between algorithms that both miss on some seeds."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        if run.system in thresholds:
+            groups.setdefault((run.system, run.algo), []).append(run)
+    rows = []
+    for (system, algo), group in sorted(groups.items()):
+        threshold = thresholds[system]
+        steps = [steps_to_threshold(r.eval_steps, r.eval_returns, threshold) for r in group]
+        budgeted = [int(r.eval_steps[-1]) if s is None else s for r, s in zip(group, steps, strict=True)]
+        seconds = [seconds_to_threshold(r, threshold) for r in group]
+        timed = None if None in seconds else mean_ci(seconds)
+        rows.append({
+            "system": system, "algo": algo, "seeds": len(group), "threshold": threshold,
+            "reached": sum(s is not None for s in steps), "steps": mean_ci(budgeted), "seconds": timed,
         })  # fmt: skip
     return rows
 

@@ -22,6 +22,7 @@ from sb3_achgn.benchmarks.rl_metrics import (
     profile_taus,
     score_matrices,
     summarize,
+    time_to_threshold,
 )
 from sb3_achgn.benchmarks.rl_presets import algo_label
 from sb3_achgn.benchmarks.rl_runs import Run, read_runs, write_csv
@@ -106,6 +107,23 @@ def markdown_summary(
         f"of the last {LAST_EVALUATIONS} evaluations of every seed, pooled. ms/step: training wall-clock per "
         "environment step (evaluations excluded), and its ratio to SAC's.\n\n"
         f"{markdown_table(frame)}\nFinal return and regret: mean ± {SEED_INTERVAL}.\n"
+    )
+
+
+def markdown_time_to_threshold(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    frame = pd.DataFrame([{
+        "system": row["system"], "algorithm": algo_label(row["algo"]), "threshold": _number(row["threshold"], 0),
+        "reached": f"{row['reached']} of {row['seeds']}", "steps to threshold": _ci(*row["steps"], 0),
+        "training seconds to threshold": "—" if row["seconds"] is None else _ci(*row["seconds"], 1),
+    } for row in rows])  # fmt: skip
+    return (
+        "\n## Steps and wall-clock to the threshold\n\n"
+        "A seed that does not reach the threshold counts at the budget (its last evaluation's step, its whole "
+        "training time). Seconds: training wall-clock (evaluations excluded) until the first evaluation at or above "
+        "the threshold, what a user waits for; comparable between algorithms run side by side on one machine.\n\n"
+        f"{markdown_table(frame)}\nMean ± {SEED_INTERVAL}.\n"
     )
 
 
@@ -195,12 +213,13 @@ def report(output: Path, thresholds: dict[str, float], command: str, regret: str
     checkpoints = checkpoint_returns(runs)
     matrices, systems, notes = score_matrices(runs)
     aggregate = aggregate_scores(matrices)
+    times = time_to_threshold(runs, thresholds)
     markdown = markdown_summary(rows, command, machine, markdown_aggregate(aggregate, systems, notes))
-    markdown += markdown_checkpoints(checkpoints)
+    markdown += markdown_checkpoints(checkpoints) + markdown_time_to_threshold(times)
     payload = {
         "command": command, "machine": machine, "model_effect": model_effect(rows), "rows": rows,
         "aggregate": {"systems": systems, "interval": BOOTSTRAP_INTERVAL, "notes": notes, "rows": aggregate},
-        "checkpoints": checkpoints,
+        "checkpoints": checkpoints, "time_to_threshold": times,
     }  # fmt: skip
     write_report(output, "summary", payload, markdown)
     write_summary_csv(rows, output / "summary.csv")

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import torch as th
 
 from sb3_achgn.benchmarks.rl_presets import (
     DREAMER,
@@ -28,6 +29,9 @@ from sb3_achgn.benchmarks.rl_presets import (
 from sb3_achgn.envs.registration import resolve_env_id
 
 RUN_COLUMNS = ("kind", "timestep", "return", "return_std", "wall_s")
+WHOLE_RANGE_ROW = "whole_range_mae"
+"""A run CSV's rows of this kind hold, in ``return``, a Dyna's one-step world-model error from whole-range states
+at each evaluation (:func:`whole_range_model_error`); the report reads only ``eval`` and ``episode`` rows."""
 """A run's CSV: one row per evaluation (``kind`` ``eval``) and per training episode (``episode``)."""
 CSV_LINE_END = "\r\n"
 """The line ending of every CSV of the benchmark: ``csv.writer``'s, which wrote the committed results."""
@@ -110,12 +114,19 @@ def run_one(
         def wall(self) -> float:
             return time.perf_counter() - self.start - self.eval_seconds
 
+        def wall_before(self, began: float) -> float:
+            return began - self.start - self.eval_seconds
+
         def evaluate(self) -> None:
             began = time.perf_counter()
             returns, _ = evaluate_policy(
                 self.model, eval_env, n_eval_episodes=preset.eval_episodes, deterministic=True,
                 return_episode_rewards=True,
             )  # fmt: skip
+            if world not in (None, ORACLE):  # the world model then, where whole-range branches start (untimed)
+                error = whole_range_model_error(self.model, env_id, seed)
+                if error is not None:
+                    rows.append((WHOLE_RANGE_ROW, self.num_timesteps, error, 0.0, self.wall_before(began)))
             self.eval_seconds += time.perf_counter() - began
             rows.append(("eval", self.num_timesteps, float(np.mean(returns)), float(np.std(returns)), self.wall()))
 
@@ -131,6 +142,7 @@ def run_one(
     model.learn(timesteps, callback=recorder, progress_bar=progress)
     train_seconds = recorder.wall()
     model_error = None if world in (None, ORACLE) else replay_model_error(model, seed)
+    whole_range_error = None if world in (None, ORACLE) else whole_range_model_error(model, env_id, seed)
     path = run_path(output, system, algo, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_csv(pd.DataFrame(rows, columns=list(RUN_COLUMNS)), path.with_suffix(".csv"))
@@ -141,7 +153,7 @@ def run_one(
         "preset": {k: getattr(preset, k) for k in RUN_SETTINGS},
         "world_model_failures": getattr(model, "world_model_failures", None),
         "nonfinite_updates": getattr(model, "nonfinite_updates", None),  # the Dreamer's skipped behaviour updates
-        "world_model_replay_mae": model_error,
+        "world_model_replay_mae": model_error, "world_model_whole_range_mae": whole_range_error,
     }  # fmt: skip
     temporary = path.with_suffix(".json.tmp")
     temporary.write_text(json.dumps(summary, indent=2) + "\n")
@@ -171,6 +183,28 @@ def replay_model_error(model: Any, seed: int, n_windows: int = 256, steps: int =
     return {"one_step": float(per_step[first]), "mean_1_to_32": float(per_step[first:].mean())}
 
 
+def whole_range_model_error(model: Any, env_id: str, seed: int, n: int = 1024) -> float | None:
+    """The final world model's one-step MAE (observation units) from ``n`` states over the task's whole range (the
+    Dyna's whole-range draw) under uniform random actions, against the exact step: how right it is where
+    whole-range branches start, off the states the agent visited. None for frames or a task without both."""
+    from sb3_achgn.dyna import ModelEnv, true_dynamics
+
+    if not hasattr(model, "whole_range_starts") or not model._has_whole_range():  # the Dreamer; frames
+        return None
+    try:
+        exact = true_dynamics(env_id)
+    except ValueError:  # no exact step for this task
+        return None
+    rng = np.random.default_rng(seed)
+    observations = model.whole_range_starts(n, rng).astype(np.float32)
+    actions = rng.uniform(-1.0, 1.0, size=(n, *model.action_space.shape)).astype(np.float32)  # the buffer's units
+    obs, act = th.as_tensor(observations), th.as_tensor(actions)
+    target = exact(observations.astype(np.float64), model._to_env_action(act).numpy().astype(np.float64))
+    generator = th.Generator().manual_seed(seed)
+    predicted, _ = ModelEnv(model.world_model, model._imagined_reward, generator=generator).predict(obs, act)
+    return float(np.abs(predicted.cpu().numpy().astype(np.float64) - target).mean())
+
+
 def check_finished_run(path: Path, preset: RLPreset, system: str) -> None:
     """Raise if the finished run at ``path`` was made with other settings than ``preset`` asks for ``system``."""
     meta = json.loads(path.with_suffix(".json").read_text())
@@ -197,6 +231,10 @@ class Run:
     episode_steps: np.ndarray
     episode_returns: np.ndarray
     ms_per_step: float
+    eval_seconds: np.ndarray | None = None
+    """Training wall-clock (evaluations excluded) at each evaluation, seconds."""
+    train_seconds: float | None = None
+    """The whole run's training wall-clock, seconds."""
 
 
 def read_run(path: Path) -> Run:
@@ -207,7 +245,7 @@ def read_run(path: Path) -> Run:
     return Run(
         meta["system"], meta["algo"], int(meta["seed"]), evals["timestep"].to_numpy(int),
         evals["return"].to_numpy(float), episodes["timestep"].to_numpy(int), episodes["return"].to_numpy(float),
-        float(meta["ms_per_step"]),
+        float(meta["ms_per_step"]), evals["wall_s"].to_numpy(float), float(meta["train_seconds"]),
     )  # fmt: skip
 
 

@@ -58,15 +58,8 @@ class BranchingMixin:
 
     def _drawn_starts(self, n: int) -> np.ndarray:
         """``n`` raw observations from ``branch_starts`` (not ``"replay"``), drawn with the agent's model generator."""
-        if self.branch_starts == "whole_range" and self._physics_spec is not None:
-            spec = self._physics_spec
-            qpos, qvel = sample_initial_states(spec.name, n, seed=int(self._model_rng.integers(2**31)))
-            return np.asarray(spec.generalized_to_obs(qpos, qvel))
-        if self.branch_starts == "whole_range" and self._task is not None and self._task.whole_range is not None:
-            return self._task.whole_range(n, self._model_rng)  # a Gymnasium task with a closed-form range
-        if self.branch_starts == "whole_range":  # a task with an observation layout (_check_branch_starts)
-            seen = self.replay_buffer.observations[: self.replay_buffer.size()]  # (size, n_envs, obs_dim), a view
-            return whole_range_observations(find_layout(self._model_setting["env_id"]), n, self._model_rng, seen)
+        if self.branch_starts == "whole_range":
+            return self.whole_range_starts(n, self._model_rng)
         drawn = np.asarray(self.branch_starts(n, self._model_rng))
         expected = (n, *self.observation_space.shape)
         finite = bool(np.all(np.isfinite(drawn)))
@@ -76,6 +69,19 @@ class BranchingMixin:
                 f"shape {drawn.shape}{'' if finite else ' with non-finite values'}"
             )
         return drawn
+
+    def whole_range_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` raw observations over the task's whole state range, drawn with ``rng``: where
+        ``branch_starts="whole_range"`` branches (the agent must have such a draw: :meth:`_has_whole_range`)."""
+        if self._physics_spec is not None:
+            spec = self._physics_spec
+            qpos, qvel = sample_initial_states(spec.name, n, seed=int(rng.integers(2**31)))
+            return np.asarray(spec.generalized_to_obs(qpos, qvel))
+        if self._task is not None and self._task.whole_range is not None:
+            return self._task.whole_range(n, rng)  # a Gymnasium task with a closed-form range
+        # a task with an observation layout (_check_branch_starts)
+        seen = self.replay_buffer.observations[: self.replay_buffer.size()]  # (size, n_envs, obs_dim), a view
+        return whole_range_observations(find_layout(self._model_setting["env_id"]), n, rng, seen)
 
     def _has_whole_range(self) -> bool:
         """Whether ``branch_starts="whole_range"`` can draw this agent's observations: state vectors (not frames) of
