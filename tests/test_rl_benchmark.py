@@ -428,7 +428,7 @@ def test_whole_range_error_is_against_pendulums_own_step():
     gaps = []
     for obs, action in zip(observations.astype(np.float32), actions, strict=True):
         env.state = np.array([np.arctan2(obs[1], obs[0]), obs[2]], dtype=np.float64)
-        next_obs, *_ = env.step(2.0 * action)
+        next_obs, *_ = env.step(env.max_torque * action)
         gaps.append(np.abs(next_obs - obs))
     assert error == pytest.approx(float(np.mean(gaps)), rel=1e-5)
 

@@ -76,10 +76,16 @@ def local_normalized_regret(episode_returns: np.ndarray, final: float, tolerance
     return float(np.sum(final - returns[: stop + 1]) / abs(final))
 
 
+def first_reached(eval_returns: np.ndarray, threshold: float) -> int | None:
+    """The index of the first evaluation whose mean return reaches ``threshold`` (None if none does)."""
+    reached = np.flatnonzero(np.asarray(eval_returns) >= threshold)
+    return int(reached[0]) if len(reached) else None
+
+
 def steps_to_threshold(eval_steps: np.ndarray, eval_returns: np.ndarray, threshold: float) -> int | None:
     """The first evaluation step whose mean return reaches ``threshold`` (None if none does)."""
-    reached = np.flatnonzero(np.asarray(eval_returns) >= threshold)
-    return int(eval_steps[reached[0]]) if len(reached) else None
+    index = first_reached(eval_returns, threshold)
+    return None if index is None else int(eval_steps[index])
 
 
 def seconds_to_threshold(run: Run, threshold: float) -> float | None:
@@ -87,8 +93,8 @@ def seconds_to_threshold(run: Run, threshold: float) -> float | None:
     waits for; the whole run's where none reaches it. None for a run written before evaluations were timed."""
     if run.eval_seconds is None or run.train_seconds is None:
         return None
-    reached = np.flatnonzero(np.asarray(run.eval_returns) >= threshold)
-    return float(run.eval_seconds[reached[0]]) if len(reached) else run.train_seconds
+    index = first_reached(run.eval_returns, threshold)
+    return run.train_seconds if index is None else float(run.eval_seconds[index])
 
 
 def normalized_score(final: float | np.ndarray, best_return: float) -> float | np.ndarray:

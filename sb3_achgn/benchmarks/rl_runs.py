@@ -29,10 +29,10 @@ from sb3_achgn.benchmarks.rl_presets import (
 from sb3_achgn.envs.registration import resolve_env_id
 
 RUN_COLUMNS = ("kind", "timestep", "return", "return_std", "wall_s")
+"""A run's CSV: one row per evaluation (``kind`` ``eval``) and per training episode (``episode``)."""
 WHOLE_RANGE_ROW = "whole_range_mae"
 """A run CSV's rows of this kind hold, in ``return``, a Dyna's one-step world-model error from whole-range states
 at each evaluation (:func:`whole_range_model_error`); the report reads only ``eval`` and ``episode`` rows."""
-"""A run's CSV: one row per evaluation (``kind`` ``eval``) and per training episode (``episode``)."""
 CSV_LINE_END = "\r\n"
 """The line ending of every CSV of the benchmark: ``csv.writer``'s, which wrote the committed results."""
 
@@ -101,6 +101,7 @@ def run_one(
             )
 
     timesteps = preset.steps_for(system)
+    learned_model = world not in (None, ORACLE)  # a world model that imagines (the oracle's is never used)
     rows: list[tuple[str, int, float, float, float]] = []  # (kind, step, return, std, wall-clock)
 
     class Recorder(BaseCallback):
@@ -123,7 +124,7 @@ def run_one(
                 self.model, eval_env, n_eval_episodes=preset.eval_episodes, deterministic=True,
                 return_episode_rewards=True,
             )  # fmt: skip
-            if world not in (None, ORACLE):  # the world model then, where whole-range branches start (untimed)
+            if learned_model:  # the world model then, where whole-range branches start (untimed)
                 error = whole_range_model_error(self.model, env_id, seed)
                 if error is not None:
                     rows.append((WHOLE_RANGE_ROW, self.num_timesteps, error, 0.0, self.wall_before(began)))
@@ -141,8 +142,8 @@ def run_one(
     recorder = Recorder()
     model.learn(timesteps, callback=recorder, progress_bar=progress)
     train_seconds = recorder.wall()
-    model_error = None if world in (None, ORACLE) else replay_model_error(model, seed)
-    whole_range_error = None if world in (None, ORACLE) else whole_range_model_error(model, env_id, seed)
+    model_error = replay_model_error(model, seed) if learned_model else None
+    whole_range_error = whole_range_model_error(model, env_id, seed) if learned_model else None
     path = run_path(output, system, algo, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_csv(pd.DataFrame(rows, columns=list(RUN_COLUMNS)), path.with_suffix(".csv"))
