@@ -107,3 +107,49 @@ def test_the_rollout_is_the_contracts_step_by_step_one(system):
         latent = net.step(latent, actions[:, t])
         expected.append(net.decode(latent))
     th.testing.assert_close(net.rollout(start, actions), th.stack(expected, 1), rtol=0, atol=0)
+
+
+def test_the_configuration_embedding_is_affine_in_the_action_and_blind_to_the_momenta():
+    """action_embedding='configuration': F = G(c) a. With a flat H (A = 0, V = 0) and no known force the integrator
+    leaves p as it is, so p' - p is F alone: the same at two momenta, doubled by a doubled action, zero at zero."""
+    net = model("cart2pole", action_embedding="configuration", known_force=False, shared_trunk=False)
+    with th.no_grad():
+        for parameter in net.hamiltonian_net.parameters():
+            parameter.zero_()
+        net.action_net[-1].weight.normal_()
+    latent = net.encode(observations("cart2pole")[:6, None])
+    other = th.cat([latent[:, : net.n], latent[:, net.n :] + th.randn_like(latent[:, net.n :])], -1)
+    action = th.rand(6, net.act_dim, dtype=th.float64) * 2 - 1
+
+    def push(state, a):
+        return net.step(state, a)[:, net.n :] - state[:, net.n :]
+
+    assert push(latent, action).abs().min() > 0
+    th.testing.assert_close(push(other, action), push(latent, action), rtol=0, atol=1e-12)
+    th.testing.assert_close(push(latent, 2 * action), 2 * push(latent, action), rtol=0, atol=1e-12)
+    th.testing.assert_close(push(latent, 0 * action), th.zeros_like(action.expand(-1, net.n)), rtol=0, atol=0)
+
+
+def test_without_an_embedding_the_step_is_the_known_force_alone():
+    """action_embedding='none' steps as the default form does at initialisation (its learned force is zero there),
+    on the same Hamiltonian; with known_force=False too the action would do nothing, which is refused."""
+    with_force, without = model("acrobot"), model("acrobot", action_embedding="none")
+    without.hamiltonian_net.load_state_dict(with_force.hamiltonian_net.state_dict())
+    start = observations("acrobot")[:5]
+    actions = th.rand(5, 7, 1, dtype=th.float64) * 2 - 1
+    th.testing.assert_close(without.rollout(start, actions), with_force.rollout(start, actions), rtol=0, atol=0)
+    assert without.action_net is None
+    with pytest.raises(ValueError, match="leaves the action no effect"):
+        model("acrobot", action_embedding="none", known_force=False)
+    with pytest.raises(ValueError, match="Unknown action_embedding 'affine'; valid: state, configuration, none"):
+        model("acrobot", action_embedding="affine")
+
+
+def test_the_embedding_and_the_trunks_survive_save_and_load(tmp_path):
+    net = make_world_model("achgn_coords", system="cartpole", action_embedding="configuration", shared_trunk=False)
+    with th.no_grad():
+        net.action_net[-1].weight.normal_()
+    again = load_world_model(save_world_model(net, tmp_path / "coords.pt"), name="achgn_coords", system="cartpole")
+    assert (again.action_embedding, again.hamiltonian_net.potential is not None) == ("configuration", True)
+    start, actions = observations("cartpole")[:4].float(), th.rand(4, 6, 1) * 2 - 1
+    th.testing.assert_close(again.rollout(start, actions), net.rollout(start, actions), rtol=0, atol=0)

@@ -19,6 +19,9 @@ from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
 
+ACTION_EMBEDDINGS = ("state", "configuration", "none")
+"""The learned force's forms (``action_embedding``): on the state and the action, affine on the configuration, none."""
+
 
 class CoordinateHamiltonianNetwork(WorldModel):
     """AC-HGN (L4DC 2025) with its phase space fixed to the system's generalized coordinates and momenta.
@@ -34,8 +37,9 @@ class CoordinateHamiltonianNetwork(WorldModel):
     - half the action's known impulse on p, dt tau(a) / 2 (``PhysicsSpec.generalized_force``: the action clipped,
       scaled and put on the actuated coordinates); the implicit midpoint rule for H over dt (symplectic and
       time-reversible for this non-separable H); the other half of the impulse (Strang splitting, second order);
-    - plus AC-HGN's learned action embedding on the momenta, F = A_zeta(x_t, a) - A_zeta(x_t, 0), zero at zero
-      action and zero at initialisation: what the known force does not explain (an actuator's own dynamics).
+    - plus AC-HGN's learned action embedding on the momenta, zero at zero action and zero at initialisation: what
+      the known force does not explain (an actuator's own dynamics); F = A_zeta(x_t, a) - A_zeta(x_t, 0) by default,
+      or G(c) a on the configuration alone (``action_embedding``; the agents' default, docs/world_models.md).
 
     Decoding is exact: q_dot = dH/dp = M(q)^-1 p, and the observation is ``generalized_to_obs(q, q_dot)``. This is
     Symplectic ODE-Net's structure (Zhong, Dey & Chakraborty, ICLR 2020) and the Hamiltonian twin of the LNN
@@ -55,6 +59,11 @@ class CoordinateHamiltonianNetwork(WorldModel):
     :param substeps: integrator steps per env step.
     :param known_force: add the spec's generalized force as an impulse (False: the learned embedding alone, as in
         AC-HGN).
+    :param action_embedding: the learned force on the momenta: ``"state"`` (F = A_zeta(x_t, a) - A_zeta(x_t, 0), an
+        MLP on the observation and the action), ``"configuration"`` (F = G(c) a, affine in the action with a gain
+        matrix from an MLP on the configuration features c alone: the input map of a port-Hamiltonian system) or
+        ``"none"`` (the known force alone; needs ``known_force``).
+    :param shared_trunk: A(c) and V(c) read one hidden network (False: one network each, as the LNN's M and V).
     """
 
     name = "achgn_coords"
@@ -75,6 +84,8 @@ class CoordinateHamiltonianNetwork(WorldModel):
         integrator: str = "midpoint",
         substeps: int = 1,
         known_force: bool = True,
+        action_embedding: str = "state",
+        shared_trunk: bool = True,
     ) -> None:
         super().__init__(obs_dim, act_dim, dt, physics_spec=physics_spec, n_encoder_frames=n_encoder_frames)
         check_coordinate_model(self.name, obs_dim, act_dim, physics_spec, n_encoder_frames, activation, substeps)
@@ -82,23 +93,35 @@ class CoordinateHamiltonianNetwork(WorldModel):
             raise ValueError(f"Unknown integrator {integrator!r}; valid: {', '.join(INTEGRATORS)}")
         if not metric_floor > 0:
             raise ValueError(f"metric_floor must be > 0 (M(q) is its inverse), got {metric_floor!r}")
+        if action_embedding not in ACTION_EMBEDDINGS:
+            raise ValueError(f"Unknown action_embedding {action_embedding!r}; valid: {', '.join(ACTION_EMBEDDINGS)}")
+        if not known_force and action_embedding == "none":
+            raise ValueError("known_force=False with action_embedding='none' leaves the action no effect: keep one")
         self.spec, self.n = physics_spec, physics_spec.n
         self.latent_dim = self.n
         self.integrator, self.substeps, self.known_force = integrator, int(substeps), bool(known_force)
+        self.action_embedding = action_embedding
         self.features = ConfigurationFeatures(physics_spec)
         self.exogenous = ExogenousEntries(physics_spec)  # none on the seven systems
         # The networks read c = trig(q) (P entries) where MechanicalHamiltonian reads (q, extra): n + (P - n).
+        extra = self.features.dim - self.n
         self.hamiltonian_net = MechanicalHamiltonian(
-            self.n, self.features.dim - self.n, tuple(hamiltonian_sizes), activation, None, metric_floor, True
+            self.n, extra, tuple(hamiltonian_sizes), activation, None, metric_floor, bool(shared_trunk)
         )
-        self.action_net = mlp(obs_dim + act_dim, self.n, tuple(hidden_sizes), "silu")
-        with th.no_grad():  # zero at initialisation: the known force alone to begin with
-            self.action_net[-1].weight.zero_()
-            self.action_net[-1].bias.zero_()
+        self.action_net = None
+        if action_embedding == "state":
+            self.action_net = mlp(obs_dim + act_dim, self.n, tuple(hidden_sizes), "silu")
+        elif action_embedding == "configuration":  # (P,) -> (n * act_dim,): G(c)
+            self.action_net = mlp(self.features.dim, self.n * act_dim, tuple(hidden_sizes), "silu")
+        if self.action_net is not None:
+            with th.no_grad():  # zero at initialisation: the known force alone to begin with
+                self.action_net[-1].weight.zero_()
+                self.action_net[-1].bias.zero_()
         self._record_config(
             n_encoder_frames=n_encoder_frames, hamiltonian_sizes=[int(h) for h in hamiltonian_sizes],
             hidden_sizes=[int(h) for h in hidden_sizes], activation=activation, metric_floor=float(metric_floor),
             integrator=integrator, substeps=self.substeps, known_force=self.known_force,
+            action_embedding=action_embedding, shared_trunk=bool(shared_trunk),
         )  # fmt: skip
 
     # -- the Hamiltonian -----------------------------------------------------------------------------------------
@@ -145,7 +168,6 @@ class CoordinateHamiltonianNetwork(WorldModel):
         hands it on: one metric evaluation fewer per step)."""
         q, p, carried = latent[..., : self.n], latent[..., self.n : 2 * self.n], latent[..., 2 * self.n :]
         action = action.to(latent.dtype)
-        x_t = self.normalize_obs(decoded)
         impulse = self.spec.generalized_force(action) * (0.5 * self.dt / self.substeps) if self.known_force else None
         h = self.dt / self.substeps
         damped = bool(self.spec.damping) and any(self.spec.damping)
@@ -159,9 +181,15 @@ class CoordinateHamiltonianNetwork(WorldModel):
                 p = p + self._damping_impulse(q, p, 0.5 * h)
             if impulse is not None:
                 p = p + impulse
-        pushed = th.cat([x_t, self.normalize_act(action)], -1)
-        at_zero = th.cat([x_t, self.normalize_act(th.zeros_like(action))], -1)
-        return th.cat([q, p + zero_force(self.action_net, pushed, at_zero), carried], -1)
+        if self.action_embedding == "configuration":  # G(c) a: (B, n, act_dim) @ (B, act_dim, 1) -> (B, n)
+            gain = self.action_net(self.features(latent[..., : self.n])).unflatten(-1, (self.n, self.act_dim))
+            p = p + (gain @ (action / self.act_std)[..., None]).squeeze(-1)
+        elif self.action_net is not None:
+            x_t = self.normalize_obs(decoded)
+            pushed = th.cat([x_t, self.normalize_act(action)], -1)
+            at_zero = th.cat([x_t, self.normalize_act(th.zeros_like(action))], -1)
+            p = p + zero_force(self.action_net, pushed, at_zero)
+        return th.cat([q, p, carried], -1)
 
     def decode(self, latent: th.Tensor) -> th.Tensor:
         """``(B, 2n + c) -> (B, obs_dim)``: q_dot = M(q)^-1 p, then the observation at (q, q_dot), exactly (the
