@@ -52,8 +52,7 @@ test-deps:
 	fi
 
 run: install
-	$(BIN)/python -m sb3_achgn.dyna --env Pendulum-v1 --world-model lnn --branch-starts whole_range --clip-sigma 1e6 \
-		--eval-freq 100 --output $(RUN_DIR)
+	$(BIN)/python -m sb3_achgn.dyna --env Pendulum-v1 --eval-freq 100 --output $(RUN_DIR)
 
 test: install test-deps
 	$(BIN)/ruff check .

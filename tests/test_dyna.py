@@ -11,6 +11,7 @@ from sb3_achgn.dyna import ACHGNDyna, MixedSampler, WorldModelMismatchError
 from sb3_achgn.envs import get_physics_spec
 from sb3_achgn.envs.task_functions import task_functions
 from sb3_achgn.world_models import UnsupportedSpaceError, WorldModelUnavailableError
+from sb3_achgn.world_models.registry import COORDINATE_KEYWORDS
 
 TINY_NETS = {"hidden_sizes": (32, 32), "hamiltonian_sizes": (32, 32), "latent_dim": 4}
 FAST = dict(
@@ -246,14 +247,15 @@ def test_quickstart_stops_at_the_threshold_and_cites_sac(tmp_path, capsys):
     from sb3_achgn.dyna.quickstart import main, reference_sac_steps
 
     argv = ["--timesteps", "600", "--eval-freq", "150", "--learning-starts", "100", "--eval-episodes", "1"]
-    argv += ["--world-model", "lnn", "--branch-starts", "whole_range", "--clip-sigma", "1e6"]  # make run's
+    # make run's: no world model named, so the default AC-HGN in coordinates in its agents' form
     result = main([*argv, "--threshold=-1e9", "--output", str(tmp_path), "--no-progress"])  # Pendulum-v1
     assert result["timesteps"] == 150 and result["steps_to_threshold"] == 150  # stopped at the first evaluation
     loaded = ACHGNDyna.load(tmp_path / "model.zip")
-    assert (loaded.world_model_name, loaded.branch_starts, loaded.clip_sigma) == ("lnn", "whole_range", 1e6)
+    assert (loaded.world_model_name, loaded.world_model_kwargs) == ("achgn_coords", COORDINATE_KEYWORDS)
     out = capsys.readouterr().out
-    assert "ACHGNDyna (lnn, whole_range branches) on Pendulum-v1" in out
-    assert any(where.startswith("rl-pendulum-v1-lnn: sac") for where in reference_sac_steps("Pendulum-v1"))
+    assert f"ACHGNDyna (achgn_coords, {loaded.branch_starts} branches) on Pendulum-v1" in out
+    references = reference_sac_steps("Pendulum-v1")
+    assert next(iter(references)).startswith("rl-pendulum-v1-default-form: sac, 10 updates per step")
     for algo, steps in reference_sac_steps("Pendulum-v1").items():
         assert f"docs/results/{algo}" in out and len(steps) >= 3
 

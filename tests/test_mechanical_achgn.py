@@ -8,6 +8,7 @@ from sb3_achgn.data import generate_trajectories
 from sb3_achgn.dreamer import ACHGNDreamer
 from sb3_achgn.dyna import ACHGNDyna
 from sb3_achgn.world_models import WorldModelEnsemble, load_world_model, make_world_model, save_world_model
+from sb3_achgn.world_models.registry import COORDINATE_KEYWORDS
 
 
 def unforced_drift(system: str, integrator: str, steps: int = 1000) -> tuple[bool, float]:
@@ -75,10 +76,17 @@ SMALL_AGENT = {"learning_starts": 10, "policy_kwargs": {"net_arch": [16, 16]}, "
 def test_the_default_world_model_is_ac_hgn_in_coordinates_where_the_task_has_them(tmp_path, capsys):
     agent = ACHGNDyna("MlpPolicy", "Pendulum-v1", verbose=1, **SMALL_AGENT)
     assert agent.world_model_name == "achgn_coords" and agent.world_model.members.name == "achgn_coords"
-    assert "world model 'achgn_coords': AC-HGN in the task's coordinates" in capsys.readouterr().out
+    assert agent.world_model_kwargs == COORDINATE_KEYWORDS
+    assert COORDINATE_KEYWORDS == {"action_embedding": "configuration", "shared_trunk": False}
+    member = agent.world_model.members
+    assert member.action_embedding == "configuration" and member.hamiltonian_net.potential is not None  # own V net
+    assert "world model 'achgn_coords': AC-HGN in the task's coordinates, with {'action_embedding'" in (
+        capsys.readouterr().out
+    )
     agent.save(tmp_path / "agent")
     loaded = ACHGNDyna.load(tmp_path / "agent")
     assert loaded.world_model_name == "achgn_coords" and not loaded._world_model_default
+    assert loaded.world_model.members.action_embedding == "configuration"
     # A named model is built as named: the registry's achgn is the AC-HGN that learns its phase space.
     assert ACHGNDyna("MlpPolicy", "pendulum", world_model="achgn", **SMALL_AGENT).world_model_name == "achgn"
 
@@ -95,17 +103,17 @@ def test_without_coordinates_the_default_falls_back_to_the_latent_ac_hgn_and_say
 
 def test_on_a_system_with_a_cart_the_default_is_ac_hgn_in_coordinates_with_a_higher_floor(tmp_path, capsys):
     agent = ACHGNDyna("MlpPolicy", "cartpole", verbose=1, **SMALL_AGENT)
-    assert (agent.world_model_name, agent.world_model_kwargs) == ("achgn_coords", {"metric_floor": 0.01})
+    assert agent.world_model_name == "achgn_coords"
+    assert agent.world_model_kwargs == {**COORDINATE_KEYWORDS, "metric_floor": 0.01}
     assert agent.world_model.members.hamiltonian_net.metric_floor == 0.01
-    assert "world model 'achgn_coords': AC-HGN in the task's coordinates, with {'metric_floor': 0.01} (a cart)" in (
-        capsys.readouterr().out
-    )
+    assert "'shared_trunk': False, 'metric_floor': 0.01} (a cart)" in capsys.readouterr().out
     agent.save(tmp_path / "agent")
     assert ACHGNDyna.load(tmp_path / "agent").world_model.members.hamiltonian_net.metric_floor == 0.01
     mine = ACHGNDyna("MlpPolicy", "cartpole", world_model_kwargs={"metric_floor": 0.1}, **SMALL_AGENT)
     assert mine.world_model.members.hamiltonian_net.metric_floor == 0.1  # the caller's keyword over the default's
     no_cart = ACHGNDyna("MlpPolicy", "pendulum", **SMALL_AGENT)
-    assert no_cart.world_model.members.hamiltonian_net.metric_floor == 1e-3 and no_cart.world_model_kwargs == {}
+    assert no_cart.world_model.members.hamiltonian_net.metric_floor == 1e-3
+    assert no_cart.world_model_kwargs == COORDINATE_KEYWORDS
 
 
 def test_on_a_mujoco_task_with_a_layout_the_default_is_the_mechanical_ac_hgn(capsys):
@@ -125,6 +133,7 @@ def test_the_dreamers_default_is_chosen_as_the_dynas(tmp_path):
     assert agent.world_model_name == "achgn_coords" and agent.world_model.name == "achgn_coords"
     agent.save(tmp_path / "dreamer")
     assert ACHGNDreamer.load(tmp_path / "dreamer").world_model_name == "achgn_coords"
-    assert ACHGNDreamer("MlpPolicy", "cartpole", **dreamer_keywords()).world_model_kwargs == {"metric_floor": 0.01}
+    cart = ACHGNDreamer("MlpPolicy", "cartpole", **dreamer_keywords())
+    assert cart.world_model_kwargs == {**COORDINATE_KEYWORDS, "metric_floor": 0.01}
     with pytest.warns(UserWarning, match="the task has no coordinates"):
         assert ACHGNDreamer("MlpPolicy", "Swimmer-v5", **dreamer_keywords()).world_model_name == "achgn"

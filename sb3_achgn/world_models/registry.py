@@ -96,6 +96,15 @@ InvertedDoublePendulum-v5, while ``achgn_mech`` trained on both (docs/results/su
 ACHGNDyna (docs/rl.md, "The Gymnasium MuJoCo tasks") it made SAC slower on InvertedDoublePendulum-v5 and was level
 on Reacher-v5, where the exact model was level with SAC too: no form is measured to pay there."""
 
+COORDINATE_KEYWORDS: dict[str, Any] = {"action_embedding": "configuration", "shared_trunk": False}
+"""``achgn_coords``' keywords wherever it is the default: its learned force affine in the action on the configuration
+alone (G(c) a, the input map of a port-Hamiltonian system) and one network each for A(c) and V(c), as the LNN's M and
+V. Fitted on the agent's first 250 random steps of Pendulum-v1, its one-step error over the whole state range was
+0.041 +- 0.011 over ten seeds against 0.091 +- 0.055 for the model's own form (the force an MLP on the whole
+observation, A and V on one trunk); inside ACHGNDyna at 10 updates per step it reached -200 in fewer steps than SAC
+where the model's own form did not (docs/benchmarks.md, "Which part of AC-HGN in coordinates errs at the first
+refit"). The model's own defaults stay, so that archives made before load as they were."""
+
 CART_KEYWORDS: dict[str, Any] = {"metric_floor": 0.01}
 """``achgn_coords``' keywords where the task has a cart: M(q)^-1 at least 0.01 I (M(q) at most 100 I). At its own
 floor of 1e-3 its inverse mass matrix reached the floor on the cart systems' whole-range data (non-finite steps on
@@ -109,23 +118,24 @@ def default_world_model(
     """The registry name an agent builds with ``world_model=None`` for a task with coordinates ``spec`` (None: none),
     the keywords it adds under the caller's ``kwargs``, and why (a line for the log).
 
-    ``achgn_coords`` where the task has coordinates (with :data:`CART_KEYWORDS` where it has a cart), ``achgn_mech``
-    where it has a declared observation layout (``spec.layout``: a Gymnasium MuJoCo task's), provided every keyword
-    in ``kwargs`` is the chosen model's own; else ``achgn``, the AC-HGN that learns its phase space.
+    ``achgn_coords`` with :data:`COORDINATE_KEYWORDS` where the task has coordinates (and :data:`CART_KEYWORDS` where
+    it has a cart), ``achgn_mech`` where it has a declared observation layout (``spec.layout``: a Gymnasium MuJoCo
+    task's), provided every keyword in ``kwargs`` is the chosen model's own; else ``achgn``, the AC-HGN that learns
+    its phase space.
     """
     if spec is not None:
         name = DEFAULT_WITH_A_LAYOUT if spec.layout else DEFAULT_WITH_COORDINATES
-        defaults = dict(CART_KEYWORDS) if name == DEFAULT_WITH_COORDINATES and spec.has_cart else {}
+        defaults: dict[str, Any] = {}
+        if name == DEFAULT_WITH_COORDINATES:
+            defaults = {**COORDINATE_KEYWORDS, **(CART_KEYWORDS if spec.has_cart else {})}
         cls, _ = world_model_class(name)
         own = set(inspect.signature(cls.__init__).parameters)
         foreign = sorted(set(kwargs or {}) - own)
         if not foreign:
             if spec.layout:
                 form = "the mechanical AC-HGN (a MuJoCo task's layout: docs/world_models.md)"
-            elif defaults:
-                form = f"AC-HGN in the task's coordinates, with {defaults} (a cart)"
             else:
-                form = "AC-HGN in the task's coordinates"
+                form = f"AC-HGN in the task's coordinates, with {defaults}" + (" (a cart)" if spec.has_cart else "")
             why = (
                 f"world model {name!r}: {form}, the best measured AC-HGN form where a task has coordinates; "
                 f"world_model='{DEFAULT_WITHOUT_COORDINATES}' learns the phase space instead"
