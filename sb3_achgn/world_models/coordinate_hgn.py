@@ -16,7 +16,7 @@ from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.coordinates import ConfigurationFeatures, ExogenousEntries, check_coordinate_model
 from sb3_achgn.world_models.hamiltonian import MechanicalHamiltonian
 from sb3_achgn.world_models.integrators import INTEGRATORS
-from sb3_achgn.world_models.networks import mlp, zero_force
+from sb3_achgn.world_models.networks import affine_force, mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
 
 ACTION_EMBEDDINGS = ("state", "configuration", "none")
@@ -181,9 +181,8 @@ class CoordinateHamiltonianNetwork(WorldModel):
                 p = p + self._damping_impulse(q, p, 0.5 * h)
             if impulse is not None:
                 p = p + impulse
-        if self.action_embedding == "configuration":  # G(c) a: (B, n, act_dim) @ (B, act_dim, 1) -> (B, n)
-            gain = self.action_net(self.features(latent[..., : self.n])).unflatten(-1, (self.n, self.act_dim))
-            p = p + (gain @ (action / self.act_std)[..., None]).squeeze(-1)
+        if self.action_embedding == "configuration":  # G(c) a at the step's starting configuration
+            p = p + affine_force(self.action_net, self.features(latent[..., : self.n]), action / self.act_std, self.n)
         elif self.action_net is not None:
             x_t = self.normalize_obs(decoded)
             pushed = th.cat([x_t, self.normalize_act(action)], -1)

@@ -31,7 +31,7 @@ from sb3_achgn.world_models.base import WorldModel
 from sb3_achgn.world_models.geco import GECO
 from sb3_achgn.world_models.hamiltonian import HamiltonianMLP, MechanicalHamiltonian, autograd_input_gradient
 from sb3_achgn.world_models.integrators import INTEGRATORS
-from sb3_achgn.world_models.networks import mlp, zero_force
+from sb3_achgn.world_models.networks import affine_force, mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
 
 ACTION_EMBEDDINGS = ("zero_force", "paper", "affine")
@@ -329,9 +329,7 @@ class HamiltonianGenerativeNetwork(WorldModel):
 
     def _force(self, x_normalized: th.Tensor, action: th.Tensor) -> th.Tensor:
         if self.action_embedding_form == "affine":
-            # (B, n * act_dim) -> (B, n, act_dim) @ (B, act_dim, 1) -> (B, n)
-            gain = self.action_net(x_normalized).unflatten(-1, (self.latent_dim, self.act_dim))
-            return (gain @ (action / self.act_std)[..., None]).squeeze(-1)
+            return affine_force(self.action_net, x_normalized, action / self.act_std, self.latent_dim)
         inputs = th.cat([x_normalized, self.normalize_act(action)], -1)
         if self.action_embedding_form == "paper":
             return self.action_net(inputs)

@@ -36,3 +36,10 @@ def zero_force(action_net: nn.Module, pushed: th.Tensor, at_zero: th.Tensor) -> 
     (measured on an AMD EPYC: differences of 1e-17).
     """
     return action_net(pushed) - action_net(at_zero)
+
+
+def affine_force(gain_net: nn.Module, inputs: th.Tensor, scaled_action: th.Tensor, n: int) -> th.Tensor:
+    """G(inputs) a ``(B, n)``: the gain matrix ``(B, n, act_dim)`` from ``gain_net``'s ``(B, n * act_dim)`` output at
+    ``inputs``, times the action ``(B, act_dim)`` scaled by its std (not centred: F is exactly zero at a = 0)."""
+    gain = gain_net(inputs).unflatten(-1, (n, scaled_action.shape[-1]))
+    return (gain @ scaled_action[..., None]).squeeze(-1)
