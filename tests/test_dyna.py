@@ -126,7 +126,7 @@ def test_learned_reward_head_fits_the_buffer():
 
 
 def test_save_load_predicts_the_same_and_keeps_learning(tmp_path):
-    model = agent("pendulum")
+    model = agent("pendulum", model_refit_patience=0)  # the later refits run their 30 steps, the loaded one's too
     model.learn(300)
     model.save(tmp_path / "agent")
     loaded = ACHGNDyna.load(tmp_path / "agent", env=model.get_env())
@@ -138,8 +138,8 @@ def test_save_load_predicts_the_same_and_keeps_learning(tmp_path):
     actor = parameters(loaded.actor)
     loaded.learn(300, reset_num_timesteps=False)
     assert loaded.num_timesteps == 600 and loaded._last_model_train == 600  # refits at 400, 500 and 600
-    # Each refit trained (early-stopped refits may keep the weights they started from, as the uninterrupted agent's)
-    assert loaded.world_model_trainer.total_steps == steps + 3 * 30
+    assert loaded.model_refit_patience == 0  # saved with the agent
+    assert loaded.world_model_trainer.total_steps == steps + 3 * 30  # each refit trained
     assert any(not th.equal(a, b) for a, b in zip(actor, loaded.actor.parameters(), strict=True))
     with pytest.raises(WorldModelMismatchError, match="world model 'achgn', not 'dnn'"):
         ACHGNDyna.load(tmp_path / "agent", world_model="dnn")

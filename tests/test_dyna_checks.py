@@ -1,6 +1,7 @@
 """Nothing wasted silently: windows that cannot be cut, the trainer's state across save and load, non-finite imagined
 rewards, bad keywords (at construction and in ``load``), damaged archives, and the agents' own fixes in errors."""
 
+import json
 import zipfile
 
 import gymnasium as gym
@@ -116,6 +117,49 @@ def test_a_loaded_agent_makes_the_refit_the_saved_one_would(kind, tmp_path):
     assert model.world_model_trainer.total_steps == loaded.world_model_trainer.total_steps
 
 
+@pytest.mark.parametrize("refit_patience", [0, 2, None])
+def test_refits_after_the_first_stop_at_model_refit_patience(refit_patience, monkeypatch):
+    model = agent(
+        "pendulum", world_model="dnn", model_patience=1, model_refit_patience=refit_patience,
+        model_gradient_steps=60, model_eval_every=10,
+    )  # fmt: skip
+    trainer, refit, seen = model.world_model_trainer, model.world_model_trainer.refit, []
+
+    def spy(*args, **kwargs):
+        result = refit(*args, **kwargs)
+        seen.append((kwargs["patience"], result))
+        return result
+
+    monkeypatch.setattr(trainer, "refit", spy)
+    model.learn(350)  # refits at 100, 200 and 300
+    assert [patience for patience, _ in seen] == [None, refit_patience, refit_patience]
+    for index, (_, result) in enumerate(seen):
+        patience = 1 if index == 0 or refit_patience is None else refit_patience  # None: model_patience's 1
+        if patience == 0:  # never early: every step of the cap
+            assert result.steps == 60 and not result.stopped_early
+        elif result.stopped_early:  # the patience-th held-out check without gain after the best ended it
+            assert result.steps == result.best_step + patience * 10
+        else:
+            assert result.steps == 60 and result.steps - result.best_step < patience * 10
+
+
+def test_archives_from_before_model_refit_patience_refit_as_they_did(tmp_path):
+    model = agent("pendulum", world_model="dnn", model_refit_patience=2)
+    model.learn(150)  # one refit: the next would take model_refit_patience
+    model.save(tmp_path / "agent.zip")
+    with zipfile.ZipFile(tmp_path / "agent.zip") as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(members["data"])
+    del data["model_refit_patience"]  # as the archives saved before the keyword existed
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "before.zip", "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+    assert ACHGNDyna.load(tmp_path / "agent.zip")._refit_patience() == 2
+    assert ACHGNDyna.load(tmp_path / "before.zip")._refit_patience() is None  # model_patience, as before
+    assert ACHGNDyna.load(tmp_path / "before.zip", model_refit_patience=3)._refit_patience() == 3
+
+
 # -- 3. non-finite imagined rewards and terminations ---------------------------------------------------------------
 def test_model_env_drops_and_counts_non_finite_rewards_and_terminations():
     model = make_world_model("dnn", system="pendulum")
@@ -162,6 +206,7 @@ def test_a_reward_function_returning_nan_does_not_reach_the_agent():
         ("dyna", "ent_coef", -0.1, "ent_coef must be 'auto'"),
         ("dyna", "model_learning_rate", -1e-3, "model_learning_rate must be a finite number above 0"),
         ("dyna", "n_elites", True, "n_elites must be an integer"),
+        ("dyna", "model_refit_patience", -1, "model_refit_patience must be an integer of at least 0, got -1"),
         ("dreamer", "gradient_steps", 0, "gradient_steps must be an integer of at least 1"),
         ("dreamer", "max_grad_norm", float("inf"), "max_grad_norm must be a finite number above 0, got inf"),
         ("dreamer", "entropy_coef", float("inf"), "entropy_coef must be a finite number"),

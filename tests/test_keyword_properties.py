@@ -40,6 +40,7 @@ SHARED = {  # the base agent's and the world model's
     "model_min_window": st.one_of(st.none(), ints(1, 6)), "model_learning_starts": ints(0, 60),
     "model_learning_rate": st.one_of(st.none(), floats(-1e-2, 1e-2)), "model_patience": ints(0, 4),
     "model_eval_every": ints(1, 8), "model_holdout_fraction": floats(-0.5, 1.5), "model_max_windows": ints(1, 200),
+    "model_refit_patience": st.one_of(st.none(), ints(0, 4)),
 }  # fmt: skip
 KEYWORDS = {
     ACHGNDyna: {

@@ -142,6 +142,19 @@ def test_rerun_reuses_the_saved_dataset(smoke, tmp_path, monkeypatch):
         replay.main([*TINY, "--seed", "1", "--output", str(tmp_path)])
 
 
+def test_models_with_keywords_are_built_with_them_under_their_own_label(smoke, tmp_path):
+    _, output = smoke
+    models = "dnn_residual,dnn_residual[hidden_sizes=[16]]"
+    args = ["--dataset", str(dataset_file(output)), "--gradient-steps", "2", "--no-progress", "--models", models]
+    replay.main([*args, "--output", str(tmp_path)])
+    rows = read_csv(tmp_path / "results.csv")
+    assert [row["model"] for row in rows][::2] == ["dnn_residual", "dnn_residual[hidden_sizes=[16]]"]
+    assert rows[0]["mae"] != rows[2]["mae"]  # another network, not the same one twice
+    plain = load_world_model(tmp_path / "models" / "Pendulum-v1_dnn_residual.pt")
+    small = load_world_model(tmp_path / "models" / "Pendulum-v1_dnn_residual-hidden_sizes=-16.pt")
+    assert plain.config["kwargs"]["hidden_sizes"] == [64, 64] and small.config["kwargs"]["hidden_sizes"] == [16]
+
+
 @pytest.mark.parametrize("model_name", MODELS)
 def test_delta_is_absolute_plus_offset(smoke, model_name):
     _, output = smoke

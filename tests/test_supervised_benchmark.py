@@ -11,6 +11,7 @@ import pytest
 
 from sb3_achgn.benchmarks import protocol, supervised
 from sb3_achgn.benchmarks import supervised_results as results
+from sb3_achgn.benchmarks.protocol import ModelSpec, parse_model_specs
 from sb3_achgn.data import generate_trajectories
 from sb3_achgn.envs import SYSTEMS as SEVEN_SYSTEMS
 from sb3_achgn.utils.cli import preset_cli
@@ -165,6 +166,19 @@ def test_model_groups_and_paper_numbers():
     assert supervised.parse_models("all") == list(PAPER_MODELS)
     assert supervised.parse_models("regularized") == ["achgn", *REGULARIZED_MODELS]
     assert supervised.parse_models("lnn, dnn,lnn") == ["lnn", "dnn"]
+    specs = parse_model_specs("lnn,achgn_coords[action_embedding='none',hamiltonian_sizes=[8, 8]],lnn")
+    assert specs == [
+        ModelSpec("lnn", "lnn", {}),
+        ModelSpec(
+            "achgn_coords[action_embedding='none',hamiltonian_sizes=[8, 8]]", "achgn_coords",
+            {"action_embedding": "none", "hamiltonian_sizes": [8, 8]},
+        ),
+    ]  # fmt: skip
+    assert [spec.name for spec in parse_model_specs("all")] == list(PAPER_MODELS)
+    with pytest.raises(UnknownWorldModelError, match="nope"):
+        parse_model_specs("nope[a=1]")
+    with pytest.raises(ValueError, match="cannot read the model 'lnn\\[a=1'"):
+        parse_model_specs("lnn[a=1")
     # The typed-in Table 2 agrees with its own overall row (the mean over the seven systems), to rounding.
     for model in PAPER_MODELS:
         mean = statistics.fmean(results.PAPER_TABLE2[system][model] for system in results.PAPER_TABLE2)

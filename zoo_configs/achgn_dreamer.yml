@@ -34,6 +34,7 @@ default: &dreamer
   model_batch_size: 64
   model_window: 4
   model_patience: 0
+  model_refit_patience: null  # the same for every refit: no early stopping
 
 # The seven systems (1000-step episodes, returns in [0, 1000]), keyed by their registered ids.
 sb3_achgn/Pendulum-v0:

@@ -31,6 +31,7 @@ default: &dyna
   model_window: 4
   model_learning_starts: 1000
   model_patience: 5
+  model_refit_patience: 1  # every refit after the first: its first held-out check without gain ends it
   model_eval_every: 50
   # -- imagination (MBPO's, refreshed every 25 steps): branches per environment step, one-step rollouts, half of
   #    each SAC batch real (MBPO's 5 % learned slower than SAC on Pendulum-v1: docs/dyna.md, "Defaults")

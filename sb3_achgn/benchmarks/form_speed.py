@@ -16,8 +16,7 @@ from typing import Any
 import pandas as pd
 import torch as th
 
-from sb3_achgn.benchmarks.rl_presets import split_top_level
-from sb3_achgn.utils.cli import parse_assignments
+from sb3_achgn.utils.cli import parse_assignments, split_top_level
 from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import WorldModelTrainer, make_world_model
 

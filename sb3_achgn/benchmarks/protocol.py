@@ -9,6 +9,7 @@ and models; ``python -m sb3_achgn.tune`` scores its trials by its validation MAE
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -20,6 +21,7 @@ from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.supervised_results import paper_mae, run_status
 from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
+from sb3_achgn.utils.cli import parse_assignments, split_top_level
 from sb3_achgn.world_models import (
     PAPER_MODELS,
     REGULARIZED_MODELS,
@@ -127,6 +129,35 @@ def parse_models(text: str) -> list[str]:
         valid = ", ".join(WORLD_MODELS)
         raise UnknownWorldModelError(f"Unknown world model {name!r}. Valid: 'all', 'regularized' or among {valid}.")
     return list(dict.fromkeys(names))
+
+
+class ModelSpec(NamedTuple):
+    """One entry of a ``--models`` list with keywords (:func:`parse_model_specs`)."""
+
+    label: str
+    """The entry as written, the tables' name for it."""
+    name: str
+    """The registry name."""
+    kwargs: dict[str, Any]
+    """The model's keywords (empty without brackets)."""
+
+
+def parse_model_specs(text: str) -> list[ModelSpec]:
+    """:func:`parse_models`' names and groups, each name optionally with the model's keywords in brackets, as the RL
+    benchmark's algorithms take them: ``"lnn,achgn_coords[action_embedding='configuration',shared_trunk=False]"``."""
+    specs: dict[str, ModelSpec] = {}
+    for part in split_top_level(text):
+        match = re.fullmatch(r"([A-Za-z0-9_]+)\s*(?:\[(.*)\])?", part)
+        if match is None:
+            raise ValueError(f"cannot read the model {part!r}: write a name, optionally with name[key=value,...]")
+        name, body = match.groups()
+        if body is None:
+            specs |= {each: ModelSpec(each, each, {}) for each in parse_models(name) if each not in specs}
+        else:
+            parse_models(name)  # an unknown name fails here
+            kwargs = parse_assignments(split_top_level(body), f"keyword of {part!r}")
+            specs.setdefault(part, ModelSpec(part, name, kwargs))
+    return list(specs.values())
 
 
 def make_data(system: str, protocol: SupervisedProtocol) -> SystemData:

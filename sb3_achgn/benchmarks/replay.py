@@ -45,7 +45,8 @@ from stable_baselines3 import SAC
 from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.common import command_line, machine_info, machine_line, publish
-from sb3_achgn.benchmarks.protocol import parse_models
+from sb3_achgn.benchmarks.protocol import ModelSpec, parse_model_specs
+from sb3_achgn.benchmarks.rl_presets import slug
 from sb3_achgn.benchmarks.supervised_results import fmt
 from sb3_achgn.data import TrajectoryDataset, Windows, generate_trajectories, system_energy
 from sb3_achgn.envs import get_physics_spec, make, resolve_env_id
@@ -188,12 +189,13 @@ def decoding_rows(model: WorldModel, test: Windows) -> tuple[list[dict[str, Any]
     return rows, per_step
 
 
-def train_world_model(name: str, env_name: str, train: Windows, args: argparse.Namespace) -> dict[str, Any]:
-    """Train ``name`` on the windows for the whole budget (no early stopping); the model and what training did."""
+def train_world_model(model_spec: ModelSpec, env_name: str, train: Windows, args: argparse.Namespace) -> dict[str, Any]:
+    """Train the model on the windows for the whole budget (no early stopping); the model and what training did."""
     th.manual_seed(args.seed)  # the same initialisation seed for every model
     spec = find_system(env_name)
-    env = None if spec is not None else make(env_name)
-    model = make_world_model(name, system=spec.name) if spec is not None else make_world_model(name, env=env)
+    name, kwargs = model_spec.name, model_spec.kwargs
+    where: dict[str, Any] = {"system": spec.name} if spec is not None else {"env": make(env_name)}
+    model = make_world_model(name, **where, **kwargs)
     config = TrainerConfig(
         gradient_steps=args.gradient_steps,
         batch_size=args.batch_size,
@@ -206,7 +208,7 @@ def train_world_model(name: str, env_name: str, train: Windows, args: argparse.N
     try:
         steps, status = trainer.fit(train).steps, "ok"
     except TrainingDivergedError as error:  # the model holds its last good state; test that one
-        tqdm.write(f"{env_name}/{name} diverged: {error}")
+        tqdm.write(f"{env_name}/{model_spec.label} diverged: {error}")
         steps, status = None, "diverged"
     return dict(
         model=model,
@@ -346,7 +348,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--dataset", type=Path, action="append", default=None, help="a saved dataset instead of a SAC run (repeatable)"
     )
-    parser.add_argument("--models", default=MODELS, help=f"comma-separated world models (default: {MODELS})")
+    parser.add_argument(
+        "--models",
+        default=MODELS,
+        help=f"comma-separated world models, name[key=value,...] with the model's keywords (default: {MODELS})",
+    )
     parser.add_argument("--gradient-steps", type=int, default=3000, help="optimizer steps per model, no early stop")
     parser.add_argument("--batch-size", type=int, default=64, help="training windows per gradient step")
     parser.add_argument("--window-steps", type=int, default=16, help="steps of the training windows")
@@ -374,7 +380,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.whole_range_test < 0:
         parser.error(f"--whole-range-test must be 0 (off) or a number of trajectories, got {args.whole_range_test}")
     try:
-        models = parse_models(args.models)
+        models = parse_model_specs(args.models)
         envs = [name.strip() for name in args.env.split(",") if name.strip()] if args.env else []
         budgets = parse_budgets(args.sac_steps, envs)
     except ValueError as error:
@@ -413,8 +419,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         datasets[env] = {**info, "n_train": train.n_trajectories, "n_test": test.n_trajectories}
         datasets[env] |= {"length": dataset.length, "system": dataset.system, "dt": dataset.dt}
         datasets[env]["episode_returns"] = dataset.rewards.sum(1).tolist()  # in the order SAC ran them
-        for name in models:
-            run = train_world_model(name, env, train_windows, args)
+        for model_spec in models:
+            name = model_spec.label
+            run = train_world_model(model_spec, env, train_windows, args)
             model = run.pop("model")
             found, errors = decoding_rows(model, test_windows)
             for row in found:
@@ -427,7 +434,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 beyond.append({"env": env, "model": name, "decoding": model.decoding, **found, **run})
                 beyond_per_step[env, name, "replay test"] = per_step[env, name, model.decoding]
             metadata = {"benchmark": "replay", "dataset": info["path"], "seed": args.seed}
-            save_world_model(model, output / "models" / f"{env.replace('/', '_')}_{name}.pt", metadata=metadata)
+            save_world_model(model, output / "models" / f"{env.replace('/', '_')}_{slug(name)}.pt", metadata=metadata)
 
     machine = machine_info()
     command = command_line("sb3_achgn.benchmarks.replay", argv)

@@ -71,7 +71,6 @@ from sb3_achgn.benchmarks.rl_presets import (
     run_path,
     slug,
     split_algo,
-    split_top_level,
 )
 from sb3_achgn.benchmarks.rl_report import (
     markdown_checkpoints,
@@ -84,7 +83,13 @@ from sb3_achgn.benchmarks.rl_report import (
 from sb3_achgn.benchmarks.rl_runs import Run, check_finished_run, read_run, read_runs, run_one, run_one_star
 from sb3_achgn.benchmarks.rl_workers import run_in_processes
 from sb3_achgn.envs.registration import resolve_env_id
-from sb3_achgn.utils.cli import check_writable_folder, nonnegative_int, parse_assignments, positive_int
+from sb3_achgn.utils.cli import (
+    check_writable_folder,
+    nonnegative_int,
+    parse_assignments,
+    positive_int,
+    split_top_level,
+)
 from sb3_achgn.utils.paths import default_output
 from sb3_achgn.utils.progress import show_progress
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from sb3_achgn.envs.systems import SYSTEMS
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
-from sb3_achgn.utils.cli import parse_assignments
+from sb3_achgn.utils.cli import parse_assignments, split_top_level
 from sb3_achgn.world_models import WORLD_MODELS
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS
 
@@ -113,20 +113,6 @@ PRESETS: dict[str, RLPreset] = {
         },
     ),
 }  # fmt: skip
-
-
-def split_top_level(text: str) -> list[str]:
-    """Split on commas outside brackets, braces and parentheses: ``"sac,achgn[a=1,b=[2, 3]]"`` ->
-    ``["sac", "achgn[a=1,b=[2, 3]]"]``; parts are stripped and empty ones dropped."""
-    parts, depth, current = [], 0, ""
-    for char in text:
-        depth += (char in "[{(") - (char in "]})")
-        if char == "," and depth == 0:
-            parts.append(current)
-            current = ""
-        else:
-            current += char
-    return [part.strip() for part in [*parts, current] if part.strip()]
 
 
 def split_algo(name: str) -> tuple[str, str | None]:

@@ -141,8 +141,9 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
       replay buffer holds ``buffer_size`` = 1e5 transitions.
     - World model: refit every ``model_train_freq`` = 1000 steps (an episode) with ``model_gradient_steps`` = 1e4
       updates of ``model_batch_size`` = 64 windows (10 per environment step on average, the reference's N1/1000),
-      without early stopping (``model_patience`` 0); a single model (``ensemble_size`` 1). Every other world-model
-      keyword is :class:`~sb3_achgn.dyna.model_based.WorldModelMixin`'s.
+      without early stopping (``model_patience`` 0; ``model_refit_patience`` None: the same for every refit); a
+      single model (``ensemble_size`` 1). Every other world-model keyword is
+      :class:`~sb3_achgn.dyna.model_based.WorldModelMixin`'s.
     - Behaviour: ``gradient_steps`` updates every ``train_freq`` steps (1 and 1: the reference's N2/1000 = 1 per step
       on average). Each takes ``batch_size`` = 64 replay states, imagines ``imagination_horizon`` = 16 steps with the
       reparameterised actor, rewards from the env's reward function where known (else a closed form or a learned
@@ -187,6 +188,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         model_train_freq: int = 1000,
         model_gradient_steps: int = 10_000,
         model_patience: int = 0,
+        model_refit_patience: int | None = None,
         model_learning_starts: int | None = None,
         model_min_window: int | None = 2,
         **kwargs: Any,
@@ -201,7 +203,7 @@ class ACHGNDreamer(WorldModelMixin, DreamerLearner):
         super().__init__(
             policy, env, world_model=world_model, learning_starts=learning_starts, ensemble_size=ensemble_size,
             n_elites=n_elites, model_train_freq=model_train_freq, model_gradient_steps=model_gradient_steps,
-            model_patience=model_patience,
+            model_patience=model_patience, model_refit_patience=model_refit_patience,
             model_learning_starts=learning_starts if model_learning_starts is None else model_learning_starts,
             model_min_window=model_min_window, **kwargs,
         )  # fmt: skip

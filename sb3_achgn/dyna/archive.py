@@ -124,6 +124,8 @@ class DynaArchiveMixin:
                 f"{path}: the saved world-model optimizer does not fit the {data.get('world_model_name')!r} world "
                 f"model that the archive's settings rebuild ({error}); train a new agent"
             ) from error
+        if "model_refit_patience" not in data and "model_refit_patience" not in kwargs:
+            model.model_refit_patience = None  # an archive from before the keyword: every refit at model_patience
         if RANDOM_STATE in state:
             model._model_rng.bit_generator.state = state[RANDOM_STATE]["model_rng"]
             model._elite_generator.set_state(state[RANDOM_STATE]["elite_generator"])

@@ -151,6 +151,8 @@ def check_model_keywords(agent: Any) -> None:
     check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if agent.model_min_window is not None:
         check_integers({"model_min_window": agent.model_min_window}, 1)
+    if agent.model_refit_patience is not None:
+        check_integers({"model_refit_patience": agent.model_refit_patience}, 0)
     check_positive({"model_learning_rate": agent.model_learning_rate}, allow_none=True)
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")

@@ -91,6 +91,8 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
     :param model_learning_starts: environment steps before the first refit.
     :param model_learning_rate: world-model learning rate (None: the model's recommended one).
     :param model_patience: held-out checks without improvement before a refit stops (0: never early).
+    :param model_refit_patience: the same for every refit after the first that succeeded: those start from a
+        fitted model and gain within their first checks, if at all (None: ``model_patience``; docs/dyna.md).
     :param model_eval_every: gradient steps between held-out checks in a refit.
     :param model_holdout_fraction: the newest share of the replay buffer held out of training at each refit.
     :param model_max_windows: the most training windows cut from the buffer per refit (its cost stays flat).
@@ -116,6 +118,7 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         model_learning_starts: int = 250,
         model_learning_rate: float | None = None,
         model_patience: int = 5,
+        model_refit_patience: int | None = 1,
         model_eval_every: int = 50,
         model_holdout_fraction: float = 0.1,
         model_max_windows: int = 20_000,
@@ -143,6 +146,7 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         self.model_min_window = model_min_window
         self.model_learning_starts, self.model_learning_rate = model_learning_starts, model_learning_rate
         self.model_patience, self.model_eval_every = model_patience, model_eval_every
+        self.model_refit_patience = model_refit_patience
         self.model_holdout_fraction, self.model_max_windows = model_holdout_fraction, model_max_windows
         self.reward_fn, self.termination_fn = reward_fn, termination_fn
         check_model_keywords(self)  # before the env's and the base agent's set-up; all keywords: _setup_model

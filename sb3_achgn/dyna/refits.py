@@ -41,6 +41,7 @@ class RefitMixin:
     model_learning_starts: int
     model_max_windows: int
     model_holdout_fraction: float
+    model_refit_patience: int | None
     world_model: Any
     world_model_trainer: WorldModelTrainer
     replay_buffer: ReplayBuffer
@@ -69,7 +70,8 @@ class RefitMixin:
         False where the buffer holds too few windows yet (tried again at the next step; skipped, counted and warned
         about once: :meth:`_skip_refit`); True once a refit ran, even one that diverged (the next waits
         ``model_train_freq`` steps rather than failing at every step).
-        ``max_steps``: this refit's step cap (None: ``model_gradient_steps``).
+        ``max_steps``: this refit's step cap (None: ``model_gradient_steps``). Its patience: ``model_patience`` until
+        a refit has succeeded, then ``model_refit_patience`` (None: ``model_patience`` still).
         """
         try:
             train, holdout = self.refit_windows(self._model_rng)
@@ -87,7 +89,9 @@ class RefitMixin:
                 stacklevel=2,
             )
         try:
-            result = self.world_model_trainer.refit(train, max_steps=max_steps, holdout=holdout)
+            result = self.world_model_trainer.refit(
+                train, max_steps=max_steps, holdout=holdout, patience=self._refit_patience()
+            )
         except TrainingDivergedError as error:
             # The trainer restored this refit's best state (its starting one, if nothing was better).
             self.world_model_failures += 1
@@ -117,6 +121,10 @@ class RefitMixin:
         self.logger.record("world_model/nonfinite_steps", self.world_model_trainer.nonfinite_steps)
         self.logger.record("world_model/window", self.refit_window)
         return True
+
+    def _refit_patience(self) -> int | None:
+        """This refit's patience (None: the trainer's, ``model_patience``): the first refit's until one succeeded."""
+        return None if self.last_refit is None else self.model_refit_patience
 
     def _skip_refit(self, error: NoWindowsError) -> None:
         """A due refit that found no windows: counted (``world_model/refits_skipped``), warned about once, and after

@@ -30,6 +30,20 @@ def literal(text: str) -> Any:
         return text.strip()
 
 
+def split_top_level(text: str) -> list[str]:
+    """Split on commas outside brackets, braces and parentheses: ``"sac,achgn[a=1,b=[2, 3]]"`` ->
+    ``["sac", "achgn[a=1,b=[2, 3]]"]``; parts are stripped and empty ones dropped."""
+    parts, depth, current = [], 0, ""
+    for char in text:
+        depth += (char in "[{(") - (char in "]})")
+        if char == "," and depth == 0:
+            parts.append(current)
+            current = ""
+        else:
+            current += char
+    return [part.strip() for part in [*parts, current] if part.strip()]
+
+
 def parse_assignments(items: Iterable[str], what: str = "keyword") -> dict[str, Any]:
     """``["rollout_horizon=5", "net_arch=[64, 64]"]`` -> ``{"rollout_horizon": 5, "net_arch": [64, 64]}``.
 
