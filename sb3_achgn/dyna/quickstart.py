@@ -31,7 +31,7 @@ from sb3_achgn.utils.progress import show_progress
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 REFERENCES = (
-    RESULTS / "rl-pendulum-v1-default-form" / "summary.json",
+    RESULTS / "rl-pendulum-v1-refit-patience" / "summary.json",
     RESULTS / "rl-pendulum-v1-lnn" / "summary.json",
     RESULTS / "rl-pendulum-v1-mbpo" / "summary.json",
     RESULTS / "rl-pendulum-v1-sac" / "summary.json",
