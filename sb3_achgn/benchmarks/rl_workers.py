@@ -86,15 +86,17 @@ def run_in_processes(function: Callable[[Any], Any], jobs: Iterable[Any], n_jobs
     )  # fmt: skip
 
     # A SIGTERM while the pool is being started is held till every job is submitted: raised inside `submit`, it
-    # can leave the pool's manager thread created but not started, which `shutdown` then cannot join.
+    # can leave the pool's manager thread created but not started, which `shutdown` then cannot join; and workers
+    # terminated then break the pool, so that the next `submit` raises BrokenProcessPool instead (seen under load).
+    # The workers are terminated once submission is over, on the way out.
     held: list[int] = []
     submitting = True
 
     def on_sigterm(signum: int, frame: Any) -> None:
-        _signal_workers(pool)
         if submitting:
             held.append(signum)
             return
+        _signal_workers(pool)
         raise SystemExit(128 + signum)
 
     in_main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there only
