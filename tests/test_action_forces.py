@@ -22,7 +22,7 @@ def build(name: str = "achgn", system: str = "cart3pole", seed: int = 0, **kwarg
     return model
 
 
-@pytest.mark.parametrize("form", ["zero_force", "affine"])
+@pytest.mark.parametrize("form", ["zero_force", "affine", "configuration"])
 def test_force_is_exactly_zero_at_zero_action(form):
     model = build(action_embedding=form)
     x = th.randn(9, model.obs_dim, dtype=th.float64)
@@ -42,6 +42,34 @@ def test_affine_force_is_linear_in_the_action():
     x = th.randn(5, model.obs_dim, dtype=th.float64)
     a, b = th.rand(5, model.act_dim, dtype=th.float64), th.rand(5, model.act_dim, dtype=th.float64)
     th.testing.assert_close(model.force(x, 2 * a - 3 * b), 2 * model.force(x, a) - 3 * model.force(x, b))
+
+
+@pytest.mark.parametrize("time_reversal", [False, True])
+def test_the_configuration_force_is_the_affine_force_of_the_configuration_entries(time_reversal):
+    """F = G(c) a with c every entry but the velocities: the same gain network fed the observation with its
+    velocities zeroed out gives the affine form's F whatever the velocities are (so F is blind to them), and no
+    mirrored pass changes it under time reversal."""
+    model = build(action_embedding="configuration", time_reversal=time_reversal)
+    velocities = [i for i, entry in enumerate(model.physics_spec.observation_layout) if entry.kind == "velocity"]
+    assert model.configuration_entries.tolist() == [i for i in range(model.obs_dim) if i not in velocities]
+    assert "configuration_entries" not in model.state_dict()  # rebuilt from the layout: checkpoints hold no index
+    x = th.randn(7, model.obs_dim, dtype=th.float64)
+    a, b = th.rand(7, model.act_dim, dtype=th.float64), th.rand(7, model.act_dim, dtype=th.float64)
+    moved = x.clone()
+    moved[:, velocities] += th.randn(7, len(velocities), dtype=th.float64)
+    assert th.equal(model.force(moved, a), model.force(x, a))
+    th.testing.assert_close(model.force(x, 2 * a - 3 * b), 2 * model.force(x, a) - 3 * model.force(x, b))
+    gain = model.action_net(x[:, model.configuration_entries]).unflatten(-1, (model.latent_dim, model.act_dim))
+    expected = (gain @ (a / model.act_std)[..., None]).squeeze(-1)
+    th.testing.assert_close(model.force(x, a), expected, rtol=0, atol=1e-12)
+    assert model.force(x, a).abs().min() > 0  # and it is not trivially zero
+
+
+def test_the_configuration_force_needs_the_layout_and_an_action_embedding():
+    with pytest.raises(ValueError, match=r"PhysicsSpec.*system="):
+        make_world_model("achgn", obs_dim=3, act_dim=1, dt=0.05, action_embedding="configuration")
+    with pytest.raises(ValueError, match="action_mode='embedding'"):
+        make_world_model("achgn", system="pendulum", action_embedding="configuration", action_mode="none")
 
 
 def test_zero_force_is_the_paper_embedding_minus_its_value_at_zero():
@@ -105,7 +133,7 @@ def test_paper_rows_are_registered_in_the_paper_form():
         assert model.config["name"] == name
     default = make_world_model("achgn", system="pendulum", **SMALL)
     assert (default.action_embedding_form, default.decoding) == ("zero_force", "delta")
-    assert set(ACTION_EMBEDDINGS) == {"paper", "zero_force", "affine"}
+    assert set(ACTION_EMBEDDINGS) == {"paper", "zero_force", "affine", "configuration"}
 
 
 @pytest.mark.parametrize(

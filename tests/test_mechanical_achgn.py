@@ -31,14 +31,14 @@ def unforced_drift(system: str, integrator: str, steps: int = 1000) -> tuple[boo
 
 @pytest.mark.parametrize("system", ["acrobot", "cart3pole", "acro3bot"])
 def test_the_registered_integrator_keeps_a_long_unforced_rollout_finite_and_its_energy(system):
-    """The midpoint rule that ``achgn_mech`` runs with keeps H to 1e-3 over 1000 steps of the chains' flow (about
-    1e-4 measured), where explicit Euler (the paper's scheme, and ``achgn_mech``'s before) changes it by 5 % or more,
+    """The midpoint rule that ``achgn_mech`` runs with keeps H to 1e-3 over 1000 steps of the chains' flow (1e-6 to
+    2e-5 measured), where explicit Euler (the paper's scheme, and ``achgn_mech``'s before) changes it by 0.3 to 2 %,
     over a hundred times as much."""
     assert make_world_model("achgn_mech", system=system).integrator == "midpoint"
     finite, drift = unforced_drift(system, "midpoint")
     assert finite and drift < 1e-3
     finite, euler_drift = unforced_drift(system, "euler")
-    assert euler_drift > 0.05 and euler_drift > 100 * drift
+    assert euler_drift > 100 * drift
 
 
 def test_the_mechanical_form_saves_and_loads(tmp_path):
@@ -51,6 +51,38 @@ def test_the_mechanical_form_saves_and_loads(tmp_path):
     again = load_world_model(path, name="achgn_mech", system="cartpole")
     assert again.hamiltonian_net.potential_out is not None and again.integrator == "midpoint"
     th.testing.assert_close(again.rollout(x[:, 0], actions), model.rollout(x[:, 0], actions), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("system", ["pendulum", "cartpole", "acro3bot"])
+def test_the_registered_action_force_is_blind_to_the_velocities(system):
+    """``achgn_mech`` pushes as a mechanical system's actuators do: F = G(c) a with c the configuration entries, so
+    changing every velocity entry of an observation leaves the force unchanged, and changing a position does not."""
+    model = make_world_model("achgn_mech", system=system).double()
+    velocities = [i for i, entry in enumerate(model.physics_spec.observation_layout) if entry.kind == "velocity"]
+    th.manual_seed(0)
+    x, action = th.randn(8, model.obs_dim, dtype=th.float64), th.randn(8, model.act_dim, dtype=th.float64)
+    moved = x.clone()
+    moved[:, velocities] += th.randn(8, len(velocities), dtype=th.float64)
+    th.testing.assert_close(model.force(moved, action), model.force(x, action), rtol=0, atol=0)
+    shifted = x.clone()
+    shifted[:, model.configuration_entries[0]] += 1.0
+    assert not th.allclose(model.force(shifted, action), model.force(x, action))
+
+
+def test_an_archive_of_the_earlier_mechanical_form_loads_as_that_form(tmp_path):
+    """``achgn_mech`` was registered with the zero-force embedding and a 128-128 H before the configuration force;
+    a checkpoint keeps every constructor keyword, so one saved then rebuilds that form, not today's preset."""
+    earlier = make_world_model(
+        "achgn_mech", system="pendulum", action_embedding="zero_force", hamiltonian_sizes=(128, 128)
+    )
+    data = generate_trajectories("pendulum", 2, 20, seed=0)
+    x, actions = th.tensor(data.observations, dtype=th.float32), th.tensor(data.actions[:, :8], dtype=th.float32)
+    earlier.set_normalization(x.reshape(-1, x.shape[-1]), actions.reshape(-1, 1))
+    again = load_world_model(save_world_model(earlier, tmp_path / "earlier.pt"), name="achgn_mech", system="pendulum")
+    today = make_world_model("achgn_mech", system="pendulum")
+    assert (today.action_embedding_form, today.config["kwargs"]["hamiltonian_sizes"]) == ("configuration", [96, 96])
+    assert (again.action_embedding_form, again.config["kwargs"]["hamiltonian_sizes"]) == ("zero_force", [128, 128])
+    th.testing.assert_close(again.rollout(x[:, 0], actions), earlier.rollout(x[:, 0], actions), rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("world_model", ["achgn_mech", "achgn_coords"])

@@ -63,7 +63,7 @@ def test_encoder_decoder_and_hamiltonian_are_symmetric(name):
     assert latent[:, model.latent_dim :].abs().max() > 1e-3
 
 
-@pytest.mark.parametrize("form", ["zero_force", "paper", "affine"])
+@pytest.mark.parametrize("form", ["zero_force", "paper", "affine", "configuration"])
 def test_the_action_force_is_even_under_time_reversal(form):
     model = build(action_embedding=form)
     x = model.normalize_obs(observations(model))

@@ -1,13 +1,14 @@
 """The lowest layer's helpers: report tables, the command lines' one override syntax, progress on a terminal."""
 
 import io
+import re
 import sys
 from dataclasses import dataclass
 
 import pandas as pd
 import pytest
 
-from sb3_achgn.utils.cli import format_assignments, parse_assignments, preset_cli
+from sb3_achgn.utils.cli import format_assignments, parse_assignments, parse_keyword_call, preset_cli
 from sb3_achgn.utils.progress import PROGRESS_VARIABLE, show_progress
 from sb3_achgn.utils.tables import markdown_table
 
@@ -29,6 +30,23 @@ def test_assignments_are_python_literals_and_round_trip():
     for bad in ("rollout_horizon", "=5"):
         with pytest.raises(ValueError, match="write KEY=VALUE"):
             parse_assignments([bad])
+
+
+def test_a_name_with_keywords_in_brackets():
+    """The one ``name[key=value,...]`` syntax of the benchmarks' algorithms, models and speed variants."""
+    assert parse_keyword_call("lnn", "model") == ("lnn", None)
+    assert parse_keyword_call(" lnn[] ", "model") == ("lnn", {})
+    assert parse_keyword_call("achgn_mech[hamiltonian_sizes=(96, 96),integrator='euler']", "model") == (
+        "achgn_mech",
+        {"hamiltonian_sizes": (96, 96), "integrator": "euler"},
+    )
+    pattern = r"[a-z]+(?::[a-z]+)?"
+    assert parse_keyword_call("crossq:lnn[real_ratio=0.5]", "algorithm", pattern) == ("crossq:lnn", {"real_ratio": 0.5})
+    for bad in ("lnn[a=1", "crossq:lnn", "l nn"):
+        with pytest.raises(ValueError, match=re.escape(f"cannot read the model {bad!r}: write a name")):
+            parse_keyword_call(bad, "model")
+    with pytest.raises(ValueError, match="'integrator': write KEY=VALUE"):
+        parse_keyword_call("achgn_mech[integrator]", "model")
 
 
 @dataclass

@@ -16,26 +16,26 @@ from typing import Any
 import pandas as pd
 import torch as th
 
-from sb3_achgn.utils.cli import parse_assignments, split_top_level
+from sb3_achgn.utils.cli import parse_keyword_call
 from sb3_achgn.utils.tables import markdown_table
 from sb3_achgn.world_models import WorldModelTrainer, make_world_model
 
 FORM_VARIANTS = (
     "achgn",
     "achgn_mech",
-    "achgn_mech[integrator='euler',shared_trunk=False,hamiltonian_gradient='autograd']",
+    "achgn_mech[action_embedding='zero_force',hamiltonian_sizes=(128,128)]",
     "achgn_coords",
     "lnn",
     "dnn_residual",
 )
-"""The default variants: the reference, the mechanical AC-HGN as registered and as it was before its midpoint rule,
-shared trunk and hand-written gradient, AC-HGN in coordinates, and the LNN and residual MLP beside them."""
+"""The default variants: the reference, the mechanical AC-HGN as registered and as it was before its configuration
+force and narrower H, AC-HGN in coordinates, and the LNN and residual MLP beside them."""
 
 
 def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     """``"achgn_mech[integrator='euler']"`` -> ``("achgn_mech", {"integrator": "euler"})``."""
-    name, _, body = spec.partition("[")
-    return name.strip(), parse_assignments(split_top_level(body.removesuffix("]")), f"keyword of {spec!r}")
+    name, kwargs = parse_keyword_call(spec, "model")
+    return name, kwargs or {}
 
 
 def bench_forms(

@@ -9,7 +9,6 @@ and models; ``python -m sb3_achgn.tune`` scores its trials by its validation MAE
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -21,7 +20,7 @@ from tqdm.auto import tqdm
 
 from sb3_achgn.benchmarks.supervised_results import paper_mae, run_status
 from sb3_achgn.data import TEST_WINDOW_STEPS, Windows, generate_trajectories
-from sb3_achgn.utils.cli import parse_assignments, split_top_level
+from sb3_achgn.utils.cli import parse_keyword_call, split_top_level
 from sb3_achgn.world_models import (
     PAPER_MODELS,
     REGULARIZED_MODELS,
@@ -147,15 +146,11 @@ def parse_model_specs(text: str) -> list[ModelSpec]:
     benchmark's algorithms take them: ``"lnn,achgn_coords[action_embedding='configuration',shared_trunk=False]"``."""
     specs: dict[str, ModelSpec] = {}
     for part in split_top_level(text):
-        match = re.fullmatch(r"([A-Za-z0-9_]+)\s*(?:\[(.*)\])?", part)
-        if match is None:
-            raise ValueError(f"cannot read the model {part!r}: write a name, optionally with name[key=value,...]")
-        name, body = match.groups()
-        if body is None:
+        name, kwargs = parse_keyword_call(part, "model")
+        if kwargs is None:
             specs |= {each: ModelSpec(each, each, {}) for each in parse_models(name) if each not in specs}
         else:
             parse_models(name)  # an unknown name fails here
-            kwargs = parse_assignments(split_top_level(body), f"keyword of {part!r}")
             specs.setdefault(part, ModelSpec(part, name, kwargs))
     return list(specs.values())
 

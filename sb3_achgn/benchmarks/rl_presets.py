@@ -10,7 +10,7 @@ from typing import Any
 
 from sb3_achgn.envs.systems import SYSTEMS
 from sb3_achgn.envs.thresholds import RETURN_THRESHOLDS
-from sb3_achgn.utils.cli import parse_assignments, split_top_level
+from sb3_achgn.utils.cli import parse_keyword_call
 from sb3_achgn.world_models import WORLD_MODELS
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS
 
@@ -136,12 +136,9 @@ def split_algo(name: str) -> tuple[str, str | None]:
 def parse_algo(spec: str) -> tuple[str, dict[str, Any]]:
     """``"achgn[rollout_horizon=5]"`` -> ``("achgn", {"rollout_horizon": 5})``: the KEY=VALUE items of the
     project's other flags (:func:`sb3_achgn.utils.cli.parse_assignments`), comma-separated."""
-    match = re.fullmatch(r"\s*([A-Za-z0-9_]+(?::[A-Za-z0-9_]+)?)\s*(?:\[(.*)\])?\s*", spec)
-    if match is None:
-        raise ValueError(f"cannot read the algorithm {spec!r}: write a name, optionally with name[key=value,...]")
-    name, body = match.group(1), match.group(2)
+    name, kwargs = parse_keyword_call(spec, "algorithm", r"[A-Za-z0-9_]+(?::[A-Za-z0-9_]+)?")
     split_algo(name)  # an unknown name fails here
-    return name, parse_assignments(split_top_level(body or ""), f"keyword of {spec!r}")
+    return name, kwargs or {}
 
 
 def algo_label(spec: str) -> str:

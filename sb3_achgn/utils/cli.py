@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import ast
 import os
+import re
 import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -57,6 +58,17 @@ def parse_assignments(items: Iterable[str], what: str = "keyword") -> dict[str, 
             raise ValueError(f"cannot read the {what} {item!r}: write KEY=VALUE, e.g. gradient_steps=10")
         result[key.strip()] = literal(value)
     return result
+
+
+def parse_keyword_call(spec: str, what: str, name_pattern: str = r"[A-Za-z0-9_]+") -> tuple[str, dict[str, Any] | None]:
+    """``"achgn[rollout_horizon=5]"`` -> ``("achgn", {"rollout_horizon": 5})``: a name (matching ``name_pattern``)
+    optionally followed by :func:`parse_assignments`' items in brackets, comma-separated; keywords None where there
+    are no brackets. ``what`` names the thing in the error (``"algorithm"``, ``"model"``)."""
+    match = re.fullmatch(rf"\s*({name_pattern})\s*(?:\[(.*)\])?\s*", spec, flags=re.DOTALL)
+    if match is None:
+        raise ValueError(f"cannot read the {what} {spec!r}: write a name, optionally with name[key=value,...]")
+    name, body = match.groups()
+    return name, None if body is None else parse_assignments(split_top_level(body), f"keyword of {spec!r}")
 
 
 def positive_int(text: str) -> int:

@@ -34,7 +34,7 @@ from sb3_achgn.world_models.integrators import INTEGRATORS
 from sb3_achgn.world_models.networks import affine_force, mlp, zero_force
 from sb3_achgn.world_models.registry import register_world_model
 
-ACTION_EMBEDDINGS = ("zero_force", "paper", "affine")
+ACTION_EMBEDDINGS = ("zero_force", "paper", "affine", "configuration")
 """The forms of AC-HGN's action force (see :class:`HamiltonianGenerativeNetwork`)."""
 
 
@@ -60,6 +60,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
       force that acts without the agent must come from H.
     - ``"affine"``: F = G_zeta(x_t) a_t with G_zeta(x) an (n, act_dim) matrix, the control-affine form of the
       paper's eq. 2 (the action unnormalised but divided by its spread, so that a = 0 gives F = 0 exactly).
+    - ``"configuration"``: F = G_zeta(c_t) a_t, the affine form on the configuration entries c_t of x_t alone (every
+      entry but the velocities: positions, cos and sin of angles, a target): the input map g(q) u of a mechanical
+      system, whose actuators push with a force that does not depend on the velocities. It is even under time
+      reversal by construction, so ``time_reversal`` needs no mirrored pass of it. Needs the observation layout.
 
     Decoding (``decoding``): ``"delta"`` (default) predicts x_hat_t = x_0 + d(s_t) - d(s_0) from a branch at x_0,
     ``"absolute"`` (the paper's) x_hat_t = d(s_t). Training is the same for both; see :class:`WorldModel`.
@@ -92,7 +96,8 @@ class HamiltonianGenerativeNetwork(WorldModel):
         (docs/world_models.md, "Mechanical structure").
     :param action_mode: ``"embedding"`` (AC-HGN: a force on the momenta), ``"hamiltonian"`` (INP-HGN: H(q, p, a))
         or ``"none"`` (HGN).
-    :param action_embedding: the form of AC-HGN's action force: ``"zero_force"``, ``"paper"`` or ``"affine"``.
+    :param action_embedding: the form of AC-HGN's action force: ``"zero_force"``, ``"paper"``, ``"affine"`` or
+        ``"configuration"`` (see above).
     :param decoding: ``"delta"`` or ``"absolute"`` prediction from a branch (see above).
     :param learn_dt: learn dt as softplus of a free parameter (AC-HGN*), starting from ``dt_init``.
     :param dt_init: initial learned dt; it needs no knowledge of the environment's dt.
@@ -131,8 +136,10 @@ class HamiltonianGenerativeNetwork(WorldModel):
 
     @classmethod
     def needs_spec(cls, params: Mapping[str, Any]) -> bool:
-        """``time_reversal`` reads the observation's layout (which entries are velocities) off the spec."""
-        return bool(params.get("time_reversal", False)) or super().needs_spec(params)
+        """``time_reversal`` and the configuration force read the observation's layout (which entries are velocities)
+        off the spec."""
+        needs_layout = bool(params.get("time_reversal", False)) or params.get("action_embedding") == "configuration"
+        return needs_layout or super().needs_spec(params)
 
     def __init__(
         self,
@@ -190,6 +197,11 @@ class HamiltonianGenerativeNetwork(WorldModel):
                 "time_reversal=True needs the system's observation layout and one encoder frame: build the model "
                 "with system= (one of the seven systems) or physics_spec=, and n_encoder_frames=1"
             )
+        if action_embedding == "configuration" and (physics_spec is None or action_mode != "embedding"):
+            raise ValueError(
+                "action_embedding='configuration' reads the configuration entries off the observation layout and is "
+                "an action force: build the model with system= or physics_spec=, and action_mode='embedding'"
+            )
         self._record_config(
             latent_dim=latent_dim, hidden_sizes=hidden_sizes, hamiltonian_sizes=hamiltonian_sizes,
             activation=activation, hamiltonian_activation=hamiltonian_activation, hamiltonian_form=hamiltonian_form,
@@ -226,9 +238,15 @@ class HamiltonianGenerativeNetwork(WorldModel):
             self.hamiltonian_net = HamiltonianMLP(2 * n + extra, tuple(hamiltonian_sizes), hamiltonian_activation)
         self.action_net: nn.Sequential | None = None
         if action_mode == "embedding":
-            # A_zeta(x, a) in R^n, or G_zeta(x) in R^{n x act_dim} for the affine form
-            affine = action_embedding == "affine"
-            in_dim, out_dim = obs_dim + (0 if affine else act_dim), n * (act_dim if affine else 1)
+            # A_zeta(x, a) in R^n, or G_zeta(x) (G_zeta(c)) in R^{n x act_dim} for the affine (configuration) form
+            affine = action_embedding in ("affine", "configuration")
+            in_dim = obs_dim + (0 if affine else act_dim)
+            if action_embedding == "configuration":  # the entries that time reversal keeps: all but the velocities
+                even = [i for i, entry in enumerate(physics_spec.observation_layout) if entry.kind != "velocity"]
+                # not persistent: rebuilt from the layout, so the weights of every earlier form load unchanged
+                self.register_buffer("configuration_entries", th.tensor(even, dtype=th.long), persistent=False)
+                in_dim = len(even)
+            out_dim = n * (act_dim if affine else 1)
             self.action_net = mlp(in_dim, out_dim, hidden, activation)
             with th.no_grad():
                 self.action_net[-1].weight.mul_(action_init_scale)
@@ -320,6 +338,9 @@ class HamiltonianGenerativeNetwork(WorldModel):
         raw action ``(B, act_dim)``; None without an action embedding (HGN, INP-HGN)."""
         if self.action_net is None:
             return None
+        if self.action_embedding_form == "configuration":  # even under time reversal as it stands
+            configuration = x_normalized.index_select(-1, self.configuration_entries)
+            return affine_force(self.action_net, configuration, action / self.act_std, self.latent_dim)
         if self.time_reversal:  # a force is even under time reversal: F(R x, a) = F(x, a)
             # one batch of 2B rows, as in _mirror_average: (B, obs_dim) x 2 -> (2B, obs_dim) -> (2B, n) -> (B, n) x 2
             both = th.cat([x_normalized, self.reverse_observation(x_normalized)], 0)
@@ -439,10 +460,14 @@ register_world_model(
 # stepped by the implicit midpoint rule, symplectic for this non-separable H (explicit Euler's open-loop rollouts blew
 # up on the acrobot and the chains), with A and V on one trunk (half the gradient's cost). A = 5 tanh(MLP(q) / 5):
 # the trained factors' entries reach about 4 on the data, and an unbounded A grew with q on a rollout that left
-# them until the midpoint step diverged (acro3bot); M(q)^-1 = A^T A + 0.01 I is positive definite.
+# them until the midpoint step diverged (acro3bot); M(q)^-1 = A^T A + 0.01 I is positive definite. The action pushes
+# as a mechanical system's actuators do, F = G(c) a on the configuration entries c alone (even under time reversal, so
+# no mirrored pass of the force), and H is 96-96 wide instead of 128-128: the H's two gradient evaluations per midpoint
+# step are the cost, and the two choices together bring a gradient step under 2x the paper form's
+# (docs/benchmarks.md, "What the mechanical AC-HGN costs") at the same supervised error.
 MECHANICAL = {
     "hamiltonian_form": "mechanical", "time_reversal": True, "integrator": "midpoint", "shared_trunk": True,
-    "metric_bound": 5.0, "metric_floor": 0.01,
+    "metric_bound": 5.0, "metric_floor": 0.01, "action_embedding": "configuration", "hamiltonian_sizes": (96, 96),
 }  # fmt: skip
 register_world_model("achgn_mech", HamiltonianGenerativeNetwork, **MECHANICAL)
 register_world_model("achgn_star_mech", HamiltonianGenerativeNetwork, learn_dt=True, **MECHANICAL)
