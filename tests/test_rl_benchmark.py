@@ -393,6 +393,47 @@ def test_report_of_committed_results_reproduces_their_summary(tmp_path):
     assert (tmp_path / "summary.csv").read_bytes() == (committed / "summary.csv").read_bytes()
 
 
+def test_world_model_errors_by_hand():
+    def dyna(seed, errors, replay):
+        run = make_run("achgn", seed, [0, 0], [0])
+        return replace(run, model_error_steps=np.array([100, 200]), model_errors=np.array(errors), replay_mae=replay)
+
+    runs = [
+        dyna(0, [0.5, 0.25], {"one_step": 0.1, "mean_1_to_32": 2.0}),
+        dyna(1, [0.5, 0.125], {"one_step": 0.1, "mean_1_to_32": float("nan")}),  # ran off: counted as infinite
+        dyna(2, [0.5, 1.0], None),
+        make_run("sac", 0, [0, 0], [0]),  # no world model: no row
+    ]
+    (row,) = rl_metrics.model_errors(runs)
+    assert row["algo"] == "achgn" and row["seeds"] == [0, 1, 2]
+    assert row["whole_range_one_step"] == [0.25, 0.125, 1.0] and row["whole_range_median"] == 0.25
+    assert row["replay_1_to_32"][0] == 2.0 and row["replay_1_to_32"][2] is None
+    assert row["replay_one_step"] == [0.1, 0.1, None] and row["replay_one_step_median"] == 0.1
+    assert row["replay_median"] == float("inf")  # the median of 2 and inf
+    assert rl_metrics.model_errors([make_run("sac", 0, [0], [0])]) == []
+
+
+def test_report_tables_and_draws_the_world_models_error_from_the_runs(tmp_path):
+    committed = RESULTS / "rl-pendulum-v1-mech-configuration"
+    shutil.copytree(committed / "runs", tmp_path / "runs")
+    settings = json.loads((committed / "settings.json").read_text())
+    rl.report(tmp_path, dict(rl.THRESHOLDS), settings["command"])
+    assert (tmp_path / "summary.csv").read_bytes() == (committed / "summary.csv").read_bytes()
+    assert (tmp_path / "model_error.png").stat().st_size > 10_000
+    (row,) = json.loads((tmp_path / "summary.json").read_text())["model_errors"]  # SAC has no model
+    assert row["algo"] == "achgn_mech" and row["seeds"] == [10, 11, 12, 13, 14]
+    for seed, whole, replay in zip(row["seeds"], row["whole_range_one_step"], row["replay_1_to_32"], strict=True):
+        path = rl.run_path(tmp_path, "Pendulum-v1", "achgn_mech", seed)
+        meta = json.loads(path.with_suffix(".json").read_text())
+        assert replay == meta["world_model_replay_mae"]["mean_1_to_32"]
+        assert row["replay_one_step"][row["seeds"].index(seed)] == meta["world_model_replay_mae"]["one_step"]
+        with path.with_suffix(".csv").open() as file:
+            last = [float(r["return"]) for r in csv.DictReader(file) if r["kind"] == "whole_range_mae"][-1]
+        assert whole == last
+    assert row["replay_median"] == sorted(row["replay_1_to_32"])[2]
+    assert "## The world model's error" in (tmp_path / "summary.md").read_text()
+
+
 @pytest.mark.parametrize(("algo", "dyna"), [("crossq:dnn_residual", True), ("tqc", False)])
 def test_crossq_and_tqc_runs_build_their_agent(algo, dyna, tmp_path):
     preset = replace(

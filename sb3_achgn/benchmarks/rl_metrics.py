@@ -189,6 +189,36 @@ def time_to_threshold(runs: list[Run], thresholds: dict[str, float]) -> list[dic
     return rows
 
 
+def _median(values: list[float | None]) -> float | None:
+    """The median of the measured values, a non-finite one (NaN: a rollout that ran off) counted as infinite."""
+    measured = [math.inf if math.isnan(v) else v for v in values if v is not None]
+    return float(np.median(measured)) if measured else None
+
+
+def model_errors(runs: list[Run]) -> list[dict[str, Any]]:
+    """Per (system, algorithm) with a learned world model, each seed's world-model error: the one-step error from
+    whole-range states at its last evaluation, and the final model's one-step and 1..32-step open-loop errors on its
+    own replay windows (None where not measured), with their medians over seeds. Medians, not means: a model whose
+    open-loop rollout leaves its data gives an error orders of magnitude above the other seeds', which a mean would
+    report as the whole algorithm's."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        if run.model_errors is not None or run.replay_mae is not None:
+            groups.setdefault((run.system, run.algo), []).append(run)
+    rows = []
+    for (system, algo), group in sorted(groups.items()):
+        whole = [None if r.model_errors is None else float(r.model_errors[-1]) for r in group]
+        replay = [None if r.replay_mae is None else float(r.replay_mae["mean_1_to_32"]) for r in group]
+        replay_one = [None if r.replay_mae is None else float(r.replay_mae["one_step"]) for r in group]
+        rows.append({
+            "system": system, "algo": algo, "seeds": [r.seed for r in group],
+            "whole_range_one_step": whole, "whole_range_median": _median(whole),
+            "replay_one_step": replay_one, "replay_one_step_median": _median(replay_one),
+            "replay_1_to_32": replay, "replay_median": _median(replay),
+        })  # fmt: skip
+    return rows
+
+
 def base_of(spec: str, dyna_keywords: frozenset[str]) -> str | None:
     """The model-free run a Dyna spec is compared with: its base agent with the same agent keywords (``None`` for a
     model-free spec). ``"crossq:achgn[gradient_steps=4,real_ratio=0.2]"`` -> ``"crossq[gradient_steps=4]"``."""

@@ -1,5 +1,6 @@
-"""The RL benchmark's report: ``summary.md`` / ``summary.json`` / ``summary.csv``, ``learning_curves.png`` and
-``performance_profile.png`` / ``.csv``, from the finished runs of an output folder (docs/benchmarks.md)."""
+"""The RL benchmark's report: ``summary.md`` / ``summary.json`` / ``summary.csv``, ``learning_curves.png``,
+``performance_profile.png`` / ``.csv`` and ``model_error.png`` (a Dyna's world-model error), from the finished runs
+of an output folder (docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from sb3_achgn.benchmarks.rl_metrics import (
     checkpoint_returns,
     mean_ci,
     model_effect,
+    model_errors,
     performance_profiles,
     profile_taus,
     score_matrices,
@@ -142,6 +144,62 @@ def markdown_checkpoints(rows: list[dict[str, Any]]) -> str:
     return "\n".join(parts)
 
 
+def _errors(values: list[float | None], median: float | None) -> str:
+    seeds = ", ".join("—" if v is None else f"{v:.3g}" for v in values)
+    return seeds if median is None else f"{seeds} (median {median:.3g})"
+
+
+def markdown_model_errors(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    frame = pd.DataFrame([{
+        "system": row["system"], "algorithm": algo_label(row["algo"]), "seeds": ", ".join(map(str, row["seeds"])),
+        "one-step whole-range MAE": _errors(row["whole_range_one_step"], row["whole_range_median"]),
+        "one-step replay MAE": _errors(row["replay_one_step"], row["replay_one_step_median"]),
+        "32-step replay MAE": _errors(row["replay_1_to_32"], row["replay_median"]),
+    } for row in rows])  # fmt: skip
+    return (
+        "\n## The world model's error\n\n"
+        "One-step whole-range MAE: the world model's error in observation units from states drawn over the task's "
+        "whole range under uniform random actions, against the exact step, at the last evaluation "
+        "(`model_error.png` draws it at every evaluation). Replay MAE: the final model's open-loop error one step "
+        "and over 1..32 steps on windows of the agent's own replay buffer (observation units; a pixel model's in "
+        "pixel values). Each seed's, then the median over seeds, a non-finite error counted as infinite (— not "
+        "measured: frames, a task without an exact step, or episodes shorter than the window).\n\n"
+        f"{markdown_table(frame)}"
+    )
+
+
+def plot_model_errors(runs: list[Run], path: Path) -> Path | None:
+    """The Dyna's one-step whole-range world-model error against environment steps: the median over seeds and the
+    seeds' range, log scale, one panel per system; None (no figure) where no run measured it."""
+    from sb3_achgn.utils.figures import subplots
+
+    measured = [run for run in runs if run.model_errors is not None]
+    if not measured:
+        return None
+    systems = sorted({run.system for run in measured})
+    figure, axes = subplots(1, len(systems), figsize=(5 * len(systems), 3.8), squeeze=False)
+    for axis, system in zip(axes[0], systems, strict=True):
+        for algo in sorted({run.algo for run in measured if run.system == system}):
+            group = [run for run in measured if run.system == system and run.algo == algo]
+            length = min(len(run.model_errors) for run in group)
+            errors = np.stack([run.model_errors[:length] for run in group])  # (seeds, evaluations)
+            errors = np.where(np.isfinite(errors), errors, np.nan)  # a run-off rollout drawn as a gap
+            steps = group[0].model_error_steps[:length]
+            axis.plot(steps, np.nanmedian(errors, axis=0), "o-", ms=3, label=f"{algo_label(algo)} ({len(group)} seeds)")
+            axis.fill_between(steps, np.nanmin(errors, axis=0), np.nanmax(errors, axis=0), alpha=0.2)
+        axis.set_yscale("log")
+        axis.set_title(f"{system}: world model off the visited states (median, range over seeds)", fontsize=9)
+        axis.set_xlabel("environment steps")
+        axis.set_ylabel("one-step whole-range MAE")
+        axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100, bbox_inches="tight")
+    return path
+
+
 def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
     """One line per (system, algorithm); the seeds' steps to threshold space-separated (``None``: not reached)."""
     frame = pd.DataFrame(rows)
@@ -214,16 +272,18 @@ def report(output: Path, thresholds: dict[str, float], command: str, regret: str
     matrices, systems, notes = score_matrices(runs)
     aggregate = aggregate_scores(matrices)
     times = time_to_threshold(runs, thresholds)
+    errors = model_errors(runs)
     markdown = markdown_summary(rows, command, machine, markdown_aggregate(aggregate, systems, notes))
-    markdown += markdown_checkpoints(checkpoints) + markdown_time_to_threshold(times)
+    markdown += markdown_checkpoints(checkpoints) + markdown_time_to_threshold(times) + markdown_model_errors(errors)
     payload = {
         "command": command, "machine": machine, "model_effect": model_effect(rows), "rows": rows,
         "aggregate": {"systems": systems, "interval": BOOTSTRAP_INTERVAL, "notes": notes, "rows": aggregate},
-        "checkpoints": checkpoints, "time_to_threshold": times,
+        "checkpoints": checkpoints, "time_to_threshold": times, "model_errors": errors,
     }  # fmt: skip
     write_report(output, "summary", payload, markdown)
     write_summary_csv(rows, output / "summary.csv")
     plot_learning_curves(runs, thresholds, output / "learning_curves.png")
+    plot_model_errors(runs, output / "model_error.png")
     if matrices:
         taus = profile_taus(matrices)
         profile = profile_frame(taus, performance_profiles(matrices, taus))

@@ -32,7 +32,8 @@ RUN_COLUMNS = ("kind", "timestep", "return", "return_std", "wall_s")
 """A run's CSV: one row per evaluation (``kind`` ``eval``) and per training episode (``episode``)."""
 WHOLE_RANGE_ROW = "whole_range_mae"
 """A run CSV's rows of this kind hold, in ``return``, a Dyna's one-step world-model error from whole-range states
-at each evaluation (:func:`whole_range_model_error`); the report reads only ``eval`` and ``episode`` rows."""
+at each evaluation (:func:`whole_range_model_error`); the report draws them (``model_error.png``) and tables the
+last one beside the final model's replay error, apart from the returns."""
 CSV_LINE_END = "\r\n"
 """The line ending of every CSV of the benchmark: ``csv.writer``'s, which wrote the committed results."""
 
@@ -236,6 +237,12 @@ class Run:
     """Training wall-clock (evaluations excluded) at each evaluation, seconds."""
     train_seconds: float | None = None
     """The whole run's training wall-clock, seconds."""
+    model_error_steps: np.ndarray | None = None
+    """A Dyna's evaluations at which its one-step whole-range world-model error was measured (None: no such rows)."""
+    model_errors: np.ndarray | None = None
+    """That error at each of them (:func:`whole_range_model_error`, observation units)."""
+    replay_mae: dict[str, float] | None = None
+    """The final world model's open-loop MAE on its own replay windows (:func:`replay_model_error`), if measured."""
 
 
 def read_run(path: Path) -> Run:
@@ -243,10 +250,13 @@ def read_run(path: Path) -> Run:
     meta = json.loads(path.with_suffix(".json").read_text())
     table = pd.read_csv(path.with_suffix(".csv"), float_precision="round_trip")  # exact, as csv wrote them
     evals, episodes = table[table["kind"] == "eval"], table[table["kind"] == "episode"]
+    errors = table[table["kind"] == WHOLE_RANGE_ROW]
     return Run(
         meta["system"], meta["algo"], int(meta["seed"]), evals["timestep"].to_numpy(int),
         evals["return"].to_numpy(float), episodes["timestep"].to_numpy(int), episodes["return"].to_numpy(float),
         float(meta["ms_per_step"]), evals["wall_s"].to_numpy(float), float(meta["train_seconds"]),
+        errors["timestep"].to_numpy(int) if len(errors) else None,
+        errors["return"].to_numpy(float) if len(errors) else None, meta.get("world_model_replay_mae"),
     )  # fmt: skip
 
 
