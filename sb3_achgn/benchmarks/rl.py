@@ -19,7 +19,8 @@ when the benchmark is started again, so a long benchmark resumes. The report (``
 keywords), then the interquartile mean of normalized scores over systems with stratified-bootstrap intervals
 (rliable's, with ``performance_profile.png``), then per system the global normalized regret, the steps to each
 system's return threshold, the final returns (mean and IQM) and the milliseconds per environment step as a ratio to
-SAC's, with the command line and the machine; ``learning_curves.png`` draws the evaluation returns with 95 % bands.
+SAC's, with the command line and the machine, and last each Dyna's world-model error (whole-range and replay);
+``learning_curves.png`` draws the evaluation returns with 95 % bands, ``model_error.png`` the world models' error.
 
 The modules: :mod:`.rl_presets` (presets, algorithm specs), :mod:`.rl_runs` (one run, resuming, reading back),
 :mod:`.rl_workers` (the processes), :mod:`.rl_metrics` (the measures), :mod:`.rl_report` (tables and figures).
@@ -273,7 +274,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 bar.update()
     result = report(output, thresholds, command, args.regret)
     Console().print(Markdown(result["markdown"]))
-    print(f"report: {output / 'summary.md'}; figures: learning_curves.png, performance_profile.png beside it")
+    figures = ["learning_curves.png", "performance_profile.png", "model_error.png"]
+    drawn = ", ".join(name for name in figures if (output / name).exists())
+    print(f"report: {output / 'summary.md'}; figures: {drawn} beside it")
     return {"output": output, **result}
 
 
