@@ -384,13 +384,18 @@ def test_performance_profile_by_hand():
     assert profile["low"][0] == profile["high"][0] == 1.0  # every resample is above 0
 
 
-def test_report_of_committed_results_reproduces_their_summary(tmp_path):
-    # The report code reads results written before it: rebuilt, the committed summary.csv comes back byte for byte.
-    committed = RESULTS / "rl-pendulum-v1-contrib"
+def rebuild_committed_report(name, tmp_path):
+    """The report of the committed runs of ``docs/results/<name>``, rebuilt in ``tmp_path`` with today's code."""
+    committed = RESULTS / name
     shutil.copytree(committed / "runs", tmp_path / "runs")
     settings = json.loads((committed / "settings.json").read_text())
     rl.report(tmp_path, dict(rl.THRESHOLDS), settings["command"])
+    # The report code reads results written before it: rebuilt, the committed summary.csv comes back byte for byte.
     assert (tmp_path / "summary.csv").read_bytes() == (committed / "summary.csv").read_bytes()
+
+
+def test_report_of_committed_results_reproduces_their_summary(tmp_path):
+    rebuild_committed_report("rl-pendulum-v1-contrib", tmp_path)
 
 
 def test_world_model_errors_by_hand():
@@ -414,11 +419,7 @@ def test_world_model_errors_by_hand():
 
 
 def test_report_tables_and_draws_the_world_models_error_from_the_runs(tmp_path):
-    committed = RESULTS / "rl-pendulum-v1-mech-configuration"
-    shutil.copytree(committed / "runs", tmp_path / "runs")
-    settings = json.loads((committed / "settings.json").read_text())
-    rl.report(tmp_path, dict(rl.THRESHOLDS), settings["command"])
-    assert (tmp_path / "summary.csv").read_bytes() == (committed / "summary.csv").read_bytes()
+    rebuild_committed_report("rl-pendulum-v1-mech-configuration", tmp_path)
     assert (tmp_path / "model_error.png").stat().st_size > 10_000
     (row,) = json.loads((tmp_path / "summary.json").read_text())["model_errors"]  # SAC has no model
     assert row["algo"] == "achgn_mech" and row["seeds"] == [10, 11, 12, 13, 14]
