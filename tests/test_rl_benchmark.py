@@ -13,7 +13,7 @@ import pytest
 import torch as th
 from rliable.metrics import aggregate_iqm
 
-from sb3_achgn.benchmarks import rl, rl_metrics
+from sb3_achgn.benchmarks import rl, rl_metrics, rl_report
 from sb3_achgn.benchmarks.common import machine_info
 from sb3_achgn.benchmarks.rl_runs import whole_range_model_error
 from sb3_achgn.envs.systems import UnknownEnvironmentError
@@ -389,16 +389,17 @@ def rebuild_committed_report(name, tmp_path):
     committed = RESULTS / name
     shutil.copytree(committed / "runs", tmp_path / "runs")
     settings = json.loads((committed / "settings.json").read_text())
-    rl.report(tmp_path, dict(rl.THRESHOLDS), settings["command"])
+    result = rl.report(tmp_path, dict(rl.THRESHOLDS), settings["command"])
     # The report code reads results written before it: rebuilt, the committed summary.csv comes back byte for byte.
     assert (tmp_path / "summary.csv").read_bytes() == (committed / "summary.csv").read_bytes()
+    return result
 
 
 def test_report_of_committed_results_reproduces_their_summary(tmp_path):
     rebuild_committed_report("rl-pendulum-v1-contrib", tmp_path)
 
 
-def test_world_model_errors_by_hand():
+def test_world_model_errors_by_hand(tmp_path):
     def dyna(seed, errors, replay):
         run = make_run("achgn", seed, [0, 0], [0])
         return replace(run, model_error_steps=np.array([100, 200]), model_errors=np.array(errors), replay_mae=replay)
@@ -416,10 +417,15 @@ def test_world_model_errors_by_hand():
     assert row["replay_one_step"] == [0.1, 0.1, None] and row["replay_one_step_median"] == 0.1
     assert row["replay_median"] == float("inf")  # the median of 2 and inf
     assert rl_metrics.model_errors([make_run("sac", 0, [0], [0])]) == []
+    # Without a measured world model there is no figure, and no file.
+    assert rl_report.plot_model_errors([make_run("sac", 0, [0], [0])], tmp_path / "model_error.png") is None
+    assert not (tmp_path / "model_error.png").exists()
 
 
 def test_report_tables_and_draws_the_world_models_error_from_the_runs(tmp_path):
-    rebuild_committed_report("rl-pendulum-v1-mech-configuration", tmp_path)
+    result = rebuild_committed_report("rl-pendulum-v1-mech-configuration", tmp_path)
+    names = ["learning_curves.png", "performance_profile.png", "model_error.png"]
+    assert result["figures"] == [tmp_path / name for name in names]  # what it drew, each written
     assert (tmp_path / "model_error.png").stat().st_size > 10_000
     (row,) = json.loads((tmp_path / "summary.json").read_text())["model_errors"]  # SAC has no model
     assert row["algo"] == "achgn_mech" and row["seeds"] == [10, 11, 12, 13, 14]

@@ -274,8 +274,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 bar.update()
     result = report(output, thresholds, command, args.regret)
     Console().print(Markdown(result["markdown"]))
-    figures = ["learning_curves.png", "performance_profile.png", "model_error.png"]
-    drawn = ", ".join(name for name in figures if (output / name).exists())
+    drawn = ", ".join(path.name for path in result["figures"])
     print(f"report: {output / 'summary.md'}; figures: {drawn} beside it")
     return {"output": output, **result}
 

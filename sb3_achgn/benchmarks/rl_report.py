@@ -144,6 +144,14 @@ def markdown_checkpoints(rows: list[dict[str, Any]]) -> str:
     return "\n".join(parts)
 
 
+def save_figure(figure: Any, path: Path) -> Path:
+    """Lay out ``figure`` and write it to ``path`` (its folder made), legends below the axes kept in the picture."""
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100, bbox_inches="tight")
+    return path
+
+
 def _errors(values: list[float | None], median: float | None) -> str:
     seeds = ", ".join("—" if v is None else f"{v:.3g}" for v in values)
     return seeds if median is None else f"{seeds} (median {median:.3g})"
@@ -194,10 +202,7 @@ def plot_model_errors(runs: list[Run], path: Path) -> Path | None:
         axis.set_xlabel("environment steps")
         axis.set_ylabel("one-step whole-range MAE")
         axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2))
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100, bbox_inches="tight")
-    return path
+    return save_figure(figure, path)
 
 
 def write_summary_csv(rows: list[dict[str, Any]], path: Path) -> None:
@@ -229,10 +234,7 @@ def plot_learning_curves(runs: list[Run], thresholds: dict[str, float], path: Pa
         axis.set_xlabel("environment steps")
         axis.set_ylabel("evaluation return")
         axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2))  # below: long labels cover no curve
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100, bbox_inches="tight")
-    return path
+    return save_figure(figure, path)
 
 
 def profile_frame(taus: np.ndarray, profiles: dict[str, dict[str, np.ndarray]]) -> pd.DataFrame:
@@ -255,10 +257,7 @@ def plot_performance_profile(frame: pd.DataFrame, systems: list[str], path: Path
     axis.set_ylabel("fraction of runs with score > τ")
     axis.set_title(f"Performance profile over {', '.join(systems)} (95% stratified bootstrap)", fontsize=9)
     axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18))
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100, bbox_inches="tight")
-    return path
+    return save_figure(figure, path)
 
 
 def report(output: Path, thresholds: dict[str, float], command: str, regret: str = "global") -> dict[str, Any]:
@@ -282,11 +281,12 @@ def report(output: Path, thresholds: dict[str, float], command: str, regret: str
     }  # fmt: skip
     write_report(output, "summary", payload, markdown)
     write_summary_csv(rows, output / "summary.csv")
-    plot_learning_curves(runs, thresholds, output / "learning_curves.png")
-    plot_model_errors(runs, output / "model_error.png")
+    figures = [plot_learning_curves(runs, thresholds, output / "learning_curves.png")]
     if matrices:
         taus = profile_taus(matrices)
         profile = profile_frame(taus, performance_profiles(matrices, taus))
         write_csv(profile, output / "performance_profile.csv")
-        plot_performance_profile(profile, systems, output / "performance_profile.png")
-    return {"rows": rows, "aggregate": aggregate, "markdown": markdown}
+        figures.append(plot_performance_profile(profile, systems, output / "performance_profile.png"))
+    figures.append(plot_model_errors(runs, output / "model_error.png"))
+    drawn = [figure for figure in figures if figure is not None]
+    return {"rows": rows, "aggregate": aggregate, "markdown": markdown, "figures": drawn}
