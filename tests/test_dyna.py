@@ -255,7 +255,7 @@ def test_quickstart_stops_at_the_threshold_and_cites_sac(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"ACHGNDyna (achgn_coords, {loaded.branch_starts} branches) on Pendulum-v1" in out
     references = reference_sac_steps("Pendulum-v1")
-    assert next(iter(references)).startswith("rl-pendulum-v1-refit-patience: sac, 10 updates per step")
+    assert next(iter(references)).startswith("rl-pendulum-v1-ensemble-of-one: sac, 10 updates per step")
     for algo, steps in reference_sac_steps("Pendulum-v1").items():
         assert f"docs/results/{algo}" in out and len(steps) >= 3
 

@@ -146,7 +146,10 @@ def test_wrong_pairs_of_observations_and_models_are_refused_with_the_fix():
     with pytest.raises(UnsupportedSpaceError, match="State observations go to a state world model"):
         ACHGNDyna("MlpPolicy", "pendulum", world_model="pixel_achgn", ensemble_size=1, n_elites=1)
     with pytest.raises(ValueError, match="pass ensemble_size=1, n_elites=1"):
-        ACHGNDyna("CnnPolicy", make_pixel_env("pendulum", SIZE), world_model="pixel_dnn")
+        ACHGNDyna("CnnPolicy", make_pixel_env("pendulum", SIZE), world_model="pixel_dnn", ensemble_size=2)
+    # left to its default, a pixel model's ensemble is the single model it can be
+    single = pixel_agent(ensemble_size=None, n_elites=None)
+    assert (single.ensemble_size, single.n_elites) == (1, 1) and single.world_model.name == "pixel_achgn"
     with pytest.raises(ValueError, match="ACHGNDreamer trains its actor through a state world model"):
         ACHGNDreamer("CnnPolicy", make_pixel_env("pendulum", SIZE), world_model="pixel_achgn")
     with pytest.raises(ValueError, match="power of two"):

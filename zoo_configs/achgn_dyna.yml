@@ -73,9 +73,10 @@ sb3_achgn/Acro3Bot-v0:
 # Gymnasium tasks: no physics spec; imagined rewards and terminations come from the closed forms of
 # sb3_achgn.envs.task_functions (Pendulum-v1, InvertedPendulum-v5, InvertedDoublePendulum-v5).
 # The settings of the committed Pendulum-v1 benchmark (docs/results/rl-pendulum-v1-mbpo): 250 random steps first.
-# At these defaults (AC-HGN) the Dyna is not faster than SAC; the setting measured to be (README, "ACHGNDyna"; what
-# `make run` trains) is LNN imagining from the whole state range:
-#   --hyperparams world_model:"'lnn'" branch_starts:"'whole_range'" clip_sigma:1e6 world_model_kwargs:"{}"
+# These entries name the paper's AC-HGN (world_model 'achgn', whose GECO thresholds the tuner tunes from them); at
+# these settings it is not faster than SAC. What `make run` trains, and what ACHGNDyna builds with no world model
+# named, is AC-HGN in the task's coordinates (docs/dyna.md, "The default world model"):
+#   --hyperparams world_model:None world_model_kwargs:"{}" ensemble_size:None n_elites:None
 Pendulum-v1:
   <<: *dyna
   n_timesteps: 5000

@@ -137,6 +137,23 @@ def _positive_text(text: str) -> bool:
     return math.isfinite(value) and value > 0
 
 
+MBPO_ENSEMBLE_SIZE, MBPO_ELITES = 7, 5
+"""MBPO's ensemble: 7 members, 5 elites (Janner et al. 2019); ``ensemble_size=None`` gives it to every registered
+world model but the default one where the task has coordinates, the pixel models and world-model classes."""
+
+
+def default_ensemble(agent: Any, single: bool) -> tuple[Any, Any]:
+    """``(ensemble_size, n_elites)`` with a None filled in: ``ensemble_size`` 1 where ``single`` (else MBPO's 7),
+    ``n_elites`` ``min(5, ensemble_size)``. Values given are returned as given, for the keyword checks to judge."""
+    size = agent.ensemble_size
+    if size is None:
+        size = 1 if single else MBPO_ENSEMBLE_SIZE
+    elites = agent.n_elites
+    if elites is None:
+        elites = min(MBPO_ELITES, size) if is_number(size) else MBPO_ELITES
+    return size, elites
+
+
 def check_model_keywords(agent: Any) -> None:
     """Refuse a model-based agent's world-model keywords that would silently do something else than asked."""
     check_integers(
@@ -144,16 +161,27 @@ def check_model_keywords(agent: Any) -> None:
             "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
             "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
             "model_eval_every": agent.model_eval_every, "model_max_windows": agent.model_max_windows,
-            "ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites,
         },
         1,
     )  # fmt: skip
+    # None: the default world model's ensemble, chosen with it in _setup_model (default_ensemble)
+    ensemble = {"ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites}
+    check_integers({name: value for name, value in ensemble.items() if value is not None}, 1)
     check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if agent.model_min_window is not None:
         check_integers({"model_min_window": agent.model_min_window}, 1)
     if agent.model_refit_patience is not None:
         check_integers({"model_refit_patience": agent.model_refit_patience}, 0)
     check_positive({"model_learning_rate": agent.model_learning_rate}, allow_none=True)
+    if agent.ensemble_size is not None and agent.n_elites is not None:  # else: checked once they are chosen
+        _check_ensemble(agent)
+    if not (is_number(agent.model_holdout_fraction) and 0.0 < agent.model_holdout_fraction < 1.0):
+        raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
+
+
+def _check_ensemble(agent: Any) -> None:
+    """Refuse an ensemble the world model asked for cannot be: more elites than members, an ensemble of pixel models
+    or of a class."""
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
     if agent.pixel_model and agent.ensemble_size > 1:
@@ -166,8 +194,6 @@ def check_model_keywords(agent: Any) -> None:
             f"an ensemble is built from a registered world model name, not the class {agent.world_model_name}: "
             "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
         )
-    if not (is_number(agent.model_holdout_fraction) and 0.0 < agent.model_holdout_fraction < 1.0):
-        raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
 
 
 def check_dyna_keywords(agent: Any) -> None:

@@ -22,7 +22,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_achgn.dyna.archive import DynaArchiveMixin
 from sb3_achgn.dyna.imagination import RewardHead, TerminationHead, TransitionFn
-from sb3_achgn.dyna.keywords import check_agent_keywords, check_model_keywords, check_model_window
+from sb3_achgn.dyna.keywords import check_agent_keywords, check_model_keywords, check_model_window, default_ensemble
 from sb3_achgn.dyna.refits import RefitMixin
 from sb3_achgn.dyna.rewards import ImaginedRewardsMixin
 from sb3_achgn.envs.registration import resolve_env_id
@@ -41,6 +41,7 @@ from sb3_achgn.world_models import (
 from sb3_achgn.world_models.convolutions import CHANNELS
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model
 from sb3_achgn.world_models.registry import (
+    DEFAULT_WITH_COORDINATES,
     DEFAULT_WITHOUT_COORDINATES,
     WORLD_MODELS,
     check_layout_size,
@@ -73,10 +74,15 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         the task's coordinates) where the task has coordinates (the seven systems, Pendulum-v1), else ``"achgn"``;
         the choice and its reason are logged once (printed with ``verbose >= 1``; a warning where the task has no
         coordinates). Or a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...), built as
-        named, or a :class:`WorldModel` subclass (``ensemble_size=1`` only).
+        named, or a :class:`WorldModel` subclass (a single model: no ensemble of a class).
     :param world_model_kwargs: keyword arguments of the world model (of each member).
-    :param ensemble_size: members of the world-model ensemble (1: a single model).
-    :param n_elites: members that predict (a random elite per imagined transition or trajectory).
+    :param ensemble_size: members of the world-model ensemble (1: a single model). None (the default): chosen with
+        the world model (:func:`~sb3_achgn.dyna.keywords.default_ensemble`): a single model for the default world
+        model where the task has coordinates (``achgn_coords``: -200 on Pendulum-v1 in the ensemble of seven's
+        steps, its first refit in a quarter of the time; docs/dyna.md, "The default world model"), for a pixel model
+        and for a world-model class; an ensemble of 7 (MBPO's) for every other registered model.
+    :param n_elites: members that predict (a random elite per imagined transition or trajectory). None (the
+        default): ``min(5, ensemble_size)``.
     :param model_train_freq: environment steps between world-model refits.
     :param model_gradient_steps: the most world-model gradient steps of one refit (it stops early on the held-out
         windows after ``model_patience`` checks without improvement, every ``model_eval_every`` steps).
@@ -108,8 +114,8 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         *,
         world_model: str | type[WorldModel] | None = None,
         world_model_kwargs: dict[str, Any] | None = None,
-        ensemble_size: int = 7,
-        n_elites: int = 5,
+        ensemble_size: int | None = None,
+        n_elites: int | None = None,
         model_train_freq: int = 250,
         model_gradient_steps: int = 500,
         model_batch_size: int = 64,
@@ -141,6 +147,10 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
             self._check_agent_spaces(spaces_of.observation_space, spaces_of.action_space)
         self.world_model_kwargs = dict(world_model_kwargs or {})
         self.ensemble_size, self.n_elites = ensemble_size, n_elites
+        if not self._world_model_default:  # a model named: its ensemble is known now; the default's in _setup_model
+            self.ensemble_size, self.n_elites = default_ensemble(
+                self, single=self.pixel_model or self.world_model_class is not None
+            )
         self.model_train_freq, self.model_gradient_steps = model_train_freq, model_gradient_steps
         self.model_batch_size, self.model_window = model_batch_size, model_window
         self.model_min_window = model_min_window
@@ -304,6 +314,10 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
                 coordinates = None  # another layout than the env's: the models without coordinates (refused if named)
             self.world_model_name, defaults, why = default_world_model(coordinates, self.world_model_kwargs)
             self.world_model_kwargs = {**defaults, **self.world_model_kwargs}  # saved: `load` rebuilds the same
+            self.ensemble_size, self.n_elites = default_ensemble(
+                self, single=self.world_model_name == DEFAULT_WITH_COORDINATES
+            )
+            check_model_keywords(self)
             self._world_model_default = False
             if self.world_model_name == DEFAULT_WITHOUT_COORDINATES:
                 warnings.warn(f"{type(self).__name__}: {why}", stacklevel=2)

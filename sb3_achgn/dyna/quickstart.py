@@ -31,14 +31,15 @@ from sb3_achgn.utils.progress import show_progress
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 REFERENCES = (
+    RESULTS / "rl-pendulum-v1-ensemble-of-one" / "summary.json",
     RESULTS / "rl-pendulum-v1-refit-patience" / "summary.json",
     RESULTS / "rl-pendulum-v1-lnn" / "summary.json",
     RESULTS / "rl-pendulum-v1-mbpo" / "summary.json",
     RESULTS / "rl-pendulum-v1-sac" / "summary.json",
 )
 """The committed RL benchmarks whose SAC rows ``main`` prints beside ACHGNDyna's steps (in a source checkout): SAC
-at 10 updates per step beside the default Dyna (held-out seeds) and the LNN Dyna, at 10 and 20 beside the other
-Dynas, and at SB3's 1."""
+at 10 updates per step beside the default Dyna (two sets of held-out seeds) and the LNN Dyna, at 10 and 20 beside
+the other Dynas, and at SB3's 1."""
 SCALES = {"Pendulum-v1": "returns are at most 0; -200 and above counts as solved"}
 """How to read a task's return; the seven systems' lie in [0, 1000]."""
 
