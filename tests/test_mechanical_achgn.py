@@ -107,13 +107,10 @@ SMALL_AGENT = {"learning_starts": 10, "policy_kwargs": {"net_arch": [16, 16]}, "
 
 def test_the_default_world_model_is_ac_hgn_in_coordinates_where_the_task_has_them(tmp_path, capsys):
     agent = ACHGNDyna("MlpPolicy", "Pendulum-v1", verbose=1, **SMALL_AGENT)
-    assert agent.world_model_name == "achgn_coords" and agent.world_model.name == "achgn_coords"
+    assert agent.world_model_name == "achgn_coords" and agent.world_model.members.name == "achgn_coords"
     assert agent.world_model_kwargs == COORDINATE_KEYWORDS
     assert COORDINATE_KEYWORDS == {"action_embedding": "configuration", "shared_trunk": False}
-    # a single model, not MBPO's ensemble (docs/dyna.md, "The default world model")
-    assert (agent.ensemble_size, agent.n_elites) == (1, 1)
-    assert not isinstance(agent.world_model, WorldModelEnsemble)
-    member = agent.world_model
+    member = agent.world_model.members
     assert member.action_embedding == "configuration" and member.hamiltonian_net.potential is not None  # own V net
     assert "world model 'achgn_coords': AC-HGN in the task's coordinates, with {'action_embedding'" in (
         capsys.readouterr().out
@@ -121,26 +118,25 @@ def test_the_default_world_model_is_ac_hgn_in_coordinates_where_the_task_has_the
     agent.save(tmp_path / "agent")
     loaded = ACHGNDyna.load(tmp_path / "agent")
     assert loaded.world_model_name == "achgn_coords" and not loaded._world_model_default
-    assert loaded.world_model.action_embedding == "configuration" and loaded.ensemble_size == 1
+    assert loaded.world_model.members.action_embedding == "configuration"
     # A named model is built as named: the registry's achgn is the AC-HGN that learns its phase space.
     assert ACHGNDyna("MlpPolicy", "pendulum", world_model="achgn", **SMALL_AGENT).world_model_name == "achgn"
 
 
-def test_the_ensemble_is_chosen_with_the_world_model_and_a_size_given_is_kept():
+def test_the_ensemble_is_mbpos_unless_the_model_cannot_be_one_and_a_size_given_is_kept():
     from sb3_achgn.world_models.coordinate_hgn import CoordinateHamiltonianNetwork
 
-    # a model named is built with MBPO's ensemble, the default's own form on a task with coordinates too
-    named = ACHGNDyna("MlpPolicy", "Pendulum-v1", world_model="achgn_coords", **SMALL_AGENT)
-    assert (named.ensemble_size, named.n_elites) == (7, 5) and named.world_model.ensemble_size == 7
-    with pytest.warns(UserWarning, match="the task has no coordinates"):
-        fallback = ACHGNDyna("MlpPolicy", "Swimmer-v5", **SMALL_AGENT)  # the latent AC-HGN: MBPO's ensemble
-    assert (fallback.ensemble_size, fallback.n_elites) == (7, 5) and fallback.world_model.n_elites == 5
+    default = ACHGNDyna("MlpPolicy", "Pendulum-v1", **SMALL_AGENT)  # the default world model: MBPO's ensemble
+    assert (default.ensemble_size, default.n_elites) == (7, 5) and default.world_model.ensemble_size == 7
     three = ACHGNDyna("MlpPolicy", "Pendulum-v1", ensemble_size=3, **SMALL_AGENT)  # n_elites follows: all three
     assert (three.ensemble_size, three.n_elites) == (3, 3) and three.world_model.n_elites == 3
-    with pytest.raises(ValueError, match=r"n_elites must be in \[1, ensemble_size=1\], got 3"):
-        ACHGNDyna("MlpPolicy", "Pendulum-v1", n_elites=3, **SMALL_AGENT)  # more elites than the default's one model
+    one = ACHGNDyna("MlpPolicy", "Pendulum-v1", ensemble_size=1, **SMALL_AGENT)
+    assert one.n_elites == 1 and not isinstance(one.world_model, WorldModelEnsemble)
+    with pytest.raises(ValueError, match=r"n_elites must be in \[1, ensemble_size=2\], got 3"):
+        ACHGNDyna("MlpPolicy", "Pendulum-v1", ensemble_size=2, n_elites=3, **SMALL_AGENT)
     with pytest.raises(ValueError, match="ensemble_size must be an integer of at least 1, got 0"):
         ACHGNDyna("MlpPolicy", "Pendulum-v1", ensemble_size=0, **SMALL_AGENT)
+    # a class cannot be an ensemble: left to the default it is one model, not an error
     own = ACHGNDyna("MlpPolicy", "Pendulum-v1", world_model=CoordinateHamiltonianNetwork, **SMALL_AGENT)
     assert (own.ensemble_size, own.n_elites) == (1, 1) and isinstance(own.world_model, CoordinateHamiltonianNetwork)
 
@@ -159,14 +155,14 @@ def test_on_a_system_with_a_cart_the_default_is_ac_hgn_in_coordinates_with_a_hig
     agent = ACHGNDyna("MlpPolicy", "cartpole", verbose=1, **SMALL_AGENT)
     assert agent.world_model_name == "achgn_coords"
     assert agent.world_model_kwargs == {**COORDINATE_KEYWORDS, "metric_floor": 0.01}
-    assert agent.world_model.hamiltonian_net.metric_floor == 0.01
+    assert agent.world_model.members.hamiltonian_net.metric_floor == 0.01
     assert "'shared_trunk': False, 'metric_floor': 0.01} (a cart)" in capsys.readouterr().out
     agent.save(tmp_path / "agent")
-    assert ACHGNDyna.load(tmp_path / "agent").world_model.hamiltonian_net.metric_floor == 0.01
+    assert ACHGNDyna.load(tmp_path / "agent").world_model.members.hamiltonian_net.metric_floor == 0.01
     mine = ACHGNDyna("MlpPolicy", "cartpole", world_model_kwargs={"metric_floor": 0.1}, **SMALL_AGENT)
-    assert mine.world_model.hamiltonian_net.metric_floor == 0.1  # the caller's keyword over the default's
+    assert mine.world_model.members.hamiltonian_net.metric_floor == 0.1  # the caller's keyword over the default's
     no_cart = ACHGNDyna("MlpPolicy", "pendulum", **SMALL_AGENT)
-    assert no_cart.world_model.hamiltonian_net.metric_floor == 1e-3
+    assert no_cart.world_model.members.hamiltonian_net.metric_floor == 1e-3
     assert no_cart.world_model_kwargs == COORDINATE_KEYWORDS
 
 

@@ -139,19 +139,17 @@ def _positive_text(text: str) -> bool:
 
 MBPO_ENSEMBLE_SIZE, MBPO_ELITES = 7, 5
 """MBPO's ensemble: 7 members, 5 elites (Janner et al. 2019); ``ensemble_size=None`` gives it to every registered
-world model but the default one where the task has coordinates, the pixel models and world-model classes."""
+world model but the pixel models, which are single models, as a world-model class is."""
 
 
-def default_ensemble(agent: Any, single: bool) -> tuple[Any, Any]:
+def default_ensemble(ensemble_size: Any, n_elites: Any, single: bool) -> tuple[Any, Any]:
     """``(ensemble_size, n_elites)`` with a None filled in: ``ensemble_size`` 1 where ``single`` (else MBPO's 7),
     ``n_elites`` ``min(5, ensemble_size)``. Values given are returned as given, for the keyword checks to judge."""
-    size = agent.ensemble_size
-    if size is None:
-        size = 1 if single else MBPO_ENSEMBLE_SIZE
-    elites = agent.n_elites
-    if elites is None:
-        elites = min(MBPO_ELITES, size) if is_number(size) else MBPO_ELITES
-    return size, elites
+    if ensemble_size is None:
+        ensemble_size = 1 if single else MBPO_ENSEMBLE_SIZE
+    if n_elites is None:
+        n_elites = min(MBPO_ELITES, ensemble_size) if is_number(ensemble_size) else MBPO_ELITES
+    return ensemble_size, n_elites
 
 
 def check_model_keywords(agent: Any) -> None:
@@ -164,17 +162,14 @@ def check_model_keywords(agent: Any) -> None:
         },
         1,
     )  # fmt: skip
-    # None: the default world model's ensemble, chosen with it in _setup_model (default_ensemble)
-    ensemble = {"ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites}
-    check_integers({name: value for name, value in ensemble.items() if value is not None}, 1)
+    check_integers({"ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites}, 1)  # default_ensemble's
     check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if agent.model_min_window is not None:
         check_integers({"model_min_window": agent.model_min_window}, 1)
     if agent.model_refit_patience is not None:
         check_integers({"model_refit_patience": agent.model_refit_patience}, 0)
     check_positive({"model_learning_rate": agent.model_learning_rate}, allow_none=True)
-    if agent.ensemble_size is not None and agent.n_elites is not None:  # else: checked once they are chosen
-        _check_ensemble(agent)
+    _check_ensemble(agent)
     if not (is_number(agent.model_holdout_fraction) and 0.0 < agent.model_holdout_fraction < 1.0):
         raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
 

@@ -26,7 +26,7 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
     other one the agent's. The agent's own ``train()`` runs unchanged on batches this class mixes, so anything
     that samples ``self.replay_buffer`` once per gradient step (SAC, CrossQ, TQC) carries it.
 
-    The world model (AC-HGN by default; ``ensemble_size`` members with ``n_elites`` elites, MBPO's ensemble)
+    The world model (AC-HGN by default, an ensemble of ``ensemble_size`` members with ``n_elites`` elites, MBPO's)
     is refit every ``model_train_freq`` environment steps on windows of the agent's replay buffer, warm-started and
     early-stopped on the newest windows, held out (:meth:`WorldModelTrainer.refit`). Every ``rollout_freq`` steps
     ``branches_per_step * rollout_freq`` short imagined rollouts (:class:`ModelEnv`), branched from real states
@@ -56,8 +56,7 @@ class DynaMixin(BranchingMixin, WorldModelMixin):
 
     Every world-model keyword (``world_model``, ``ensemble_size``, ``n_elites``, ``model_train_freq``,
     ``model_gradient_steps``, ``reward_fn``, ...) is :class:`~sb3_achgn.dyna.model_based.WorldModelMixin`'s, with the
-    defaults it gives (one model for the default world model where the task has coordinates, else an ensemble of 7
-    with 5 elites; refits every 250 steps); the imagination's are these:
+    defaults it gives (an ensemble of 7 with 5 elites, refits every 250 steps); the imagination's are these:
 
     :param rollout_freq: environment steps between imagination refreshes.
     :param branches_per_step: imagined branches per environment step (MBPO: 400).

@@ -41,7 +41,6 @@ from sb3_achgn.world_models import (
 from sb3_achgn.world_models.convolutions import CHANNELS
 from sb3_achgn.world_models.pixels import PIXEL_WORLD_MODELS, make_pixel_world_model
 from sb3_achgn.world_models.registry import (
-    DEFAULT_WITH_COORDINATES,
     DEFAULT_WITHOUT_COORDINATES,
     WORLD_MODELS,
     check_layout_size,
@@ -76,11 +75,11 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
         coordinates). Or a registry name (``"achgn"``, ``"achgn_star"``, ``"dnn_residual"``, ``"lnn"``, ...), built as
         named, or a :class:`WorldModel` subclass (a single model: no ensemble of a class).
     :param world_model_kwargs: keyword arguments of the world model (of each member).
-    :param ensemble_size: members of the world-model ensemble (1: a single model). None (the default): chosen with
-        the world model (:func:`~sb3_achgn.dyna.keywords.default_ensemble`): a single model for the default world
-        model where the task has coordinates (``achgn_coords``: -200 on Pendulum-v1 in the ensemble of seven's
-        steps, its first refit in a quarter of the time; docs/dyna.md, "The default world model"), for a pixel model
-        and for a world-model class; an ensemble of 7 (MBPO's) for every other registered model.
+    :param ensemble_size: members of the world-model ensemble (1: a single model). None (the default): MBPO's 7,
+        or a single model for a pixel model and a world-model class, which cannot be ensembles
+        (:func:`~sb3_achgn.dyna.keywords.default_ensemble`). One model of the default's form reached -200 on
+        Pendulum-v1 in the ensemble's steps at a quarter of its refit time, and failed two seeds of five on the
+        paper's pendulum (docs/dyna.md, "The default world model"), so the default stays the ensemble.
     :param n_elites: members that predict (a random elite per imagined transition or trajectory). None (the
         default): ``min(5, ensemble_size)``.
     :param model_train_freq: environment steps between world-model refits.
@@ -146,11 +145,8 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
             spaces_of = gym.make(env) if isinstance(env, str) else env
             self._check_agent_spaces(spaces_of.observation_space, spaces_of.action_space)
         self.world_model_kwargs = dict(world_model_kwargs or {})
-        self.ensemble_size, self.n_elites = ensemble_size, n_elites
-        if not self._world_model_default:  # a model named: its ensemble is known now; the default's in _setup_model
-            self.ensemble_size, self.n_elites = default_ensemble(
-                self, single=self.pixel_model or self.world_model_class is not None
-            )
+        single = self.pixel_model or self.world_model_class is not None  # neither can be an ensemble
+        self.ensemble_size, self.n_elites = default_ensemble(ensemble_size, n_elites, single)
         self.model_train_freq, self.model_gradient_steps = model_train_freq, model_gradient_steps
         self.model_batch_size, self.model_window = model_batch_size, model_window
         self.model_min_window = model_min_window
@@ -314,10 +310,6 @@ class WorldModelMixin(RefitMixin, ImaginedRewardsMixin, DynaArchiveMixin):
                 coordinates = None  # another layout than the env's: the models without coordinates (refused if named)
             self.world_model_name, defaults, why = default_world_model(coordinates, self.world_model_kwargs)
             self.world_model_kwargs = {**defaults, **self.world_model_kwargs}  # saved: `load` rebuilds the same
-            self.ensemble_size, self.n_elites = default_ensemble(
-                self, single=self.world_model_name == DEFAULT_WITH_COORDINATES
-            )
-            check_model_keywords(self)
             self._world_model_default = False
             if self.world_model_name == DEFAULT_WITHOUT_COORDINATES:
                 warnings.warn(f"{type(self).__name__}: {why}", stacklevel=2)
