@@ -138,8 +138,8 @@ def _positive_text(text: str) -> bool:
 
 
 MBPO_ENSEMBLE_SIZE, MBPO_ELITES = 7, 5
-"""MBPO's ensemble: 7 members, 5 elites (Janner et al. 2019); ``ensemble_size=None`` gives it to every registered
-world model but the pixel models, which are single models, as a world-model class is."""
+"""MBPO's ensemble: 7 members, 5 elites (Janner et al. 2019), what ``ensemble_size=None`` gives every world model
+that can be an ensemble (not a pixel model, not a world-model class)."""
 
 
 def default_ensemble(ensemble_size: Any, n_elites: Any, single: bool) -> tuple[Any, Any]:
@@ -159,24 +159,16 @@ def check_model_keywords(agent: Any) -> None:
             "model_train_freq": agent.model_train_freq, "model_gradient_steps": agent.model_gradient_steps,
             "model_batch_size": agent.model_batch_size, "model_window": agent.model_window,
             "model_eval_every": agent.model_eval_every, "model_max_windows": agent.model_max_windows,
+            "ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites,
         },
         1,
     )  # fmt: skip
-    check_integers({"ensemble_size": agent.ensemble_size, "n_elites": agent.n_elites}, 1)  # default_ensemble's
     check_integers({"model_learning_starts": agent.model_learning_starts, "model_patience": agent.model_patience}, 0)
     if agent.model_min_window is not None:
         check_integers({"model_min_window": agent.model_min_window}, 1)
     if agent.model_refit_patience is not None:
         check_integers({"model_refit_patience": agent.model_refit_patience}, 0)
     check_positive({"model_learning_rate": agent.model_learning_rate}, allow_none=True)
-    _check_ensemble(agent)
-    if not (is_number(agent.model_holdout_fraction) and 0.0 < agent.model_holdout_fraction < 1.0):
-        raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
-
-
-def _check_ensemble(agent: Any) -> None:
-    """Refuse an ensemble the world model asked for cannot be: more elites than members, an ensemble of pixel models
-    or of a class."""
     if not 1 <= agent.n_elites <= agent.ensemble_size:
         raise ValueError(f"n_elites must be in [1, ensemble_size={agent.ensemble_size}], got {agent.n_elites}")
     if agent.pixel_model and agent.ensemble_size > 1:
@@ -189,6 +181,8 @@ def _check_ensemble(agent: Any) -> None:
             f"an ensemble is built from a registered world model name, not the class {agent.world_model_name}: "
             "register it (sb3_achgn.world_models.registry.register_world_model) or pass ensemble_size=1"
         )
+    if not (is_number(agent.model_holdout_fraction) and 0.0 < agent.model_holdout_fraction < 1.0):
+        raise ValueError(f"model_holdout_fraction must be in (0, 1), got {agent.model_holdout_fraction}")
 
 
 def check_dyna_keywords(agent: Any) -> None:
